@@ -1,0 +1,85 @@
+"""The ``mambaplace`` command. Thin: each subcommand parses its flags and calls one function.
+
+User errors (bad paths, bad data, bad config) end with one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+
+class UserError(Exception):
+    """An error the user can fix; printed as one line, exit code 2."""
+
+
+def _call(target: str):
+    """Lazy ``module:function`` so ``mambaplace --help`` does not import JAX."""
+    module, func = target.split(":")
+    return lambda args: getattr(importlib.import_module(module), func)(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mambaplace", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("make-synthetic", help="generate a synthetic KITTI360Pose-like city")
+    s.add_argument("--preset", choices=["tiny", "small", "kitti-scale"], default="small")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, help="output dataset directory")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    s.set_defaults(run=_call("mambaplace_jax.data.synthetic:cli_make_synthetic"))
+
+    s = sub.add_parser("import-kitti360pose", help="import the released KITTI360Pose pickles")
+    s.add_argument("src", help="folder with cells/, poses/ and optionally direction/")
+    s.add_argument("--out", required=True, help="output dataset directory")
+    s.add_argument("--skip-invalid", action="store_true",
+                   help="drop and count invalid records instead of stopping")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    s.set_defaults(run=_call("mambaplace_jax.data.kitti360pose:cli_import"))
+
+    s = sub.add_parser("data-stats", help="counts per split, class, colour and direction")
+    s.add_argument("data", help="dataset directory")
+    s.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    s.set_defaults(run=_call("mambaplace_jax.data.stats:cli_data_stats"))
+
+    s = sub.add_parser("evaluate", help="retrieval and localization recall of a trained work dir")
+    s.add_argument("--workdir", required=True)
+    s.add_argument("--split", choices=["val", "test"], default="val")
+    s.add_argument("--data", default=None, help="dataset directory (default: the training data)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(run=_call("mambaplace_jax.eval.evaluate:cli_evaluate"))
+
+    s = sub.add_parser("localize", help="localize a free-text description on a map")
+    s.add_argument("text")
+    s.add_argument("--workdir", required=True)
+    s.add_argument("--map", required=True, help="dataset directory whose cells form the map")
+    s.add_argument("--split", choices=["train", "val", "test"], default="test")
+    s.add_argument("--top-k", type=int, default=5)
+    s.add_argument("--plot", default=None, help="write a PNG of the top cells")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(run=_call("mambaplace_jax.eval.localize:cli_localize"))
+
+    s = sub.add_parser("convert-text2loc", help="import Text2Loc PyTorch checkpoints")
+    s.add_argument("coarse")
+    s.add_argument("fine")
+    s.add_argument("--out", required=True, help="work dir to write")
+    s.set_defaults(run=_call("mambaplace_jax.convert.text2loc:cli_convert_text2loc"))
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from mambaplace_jax.data.store import DataError  # light: numpy only
+
+    try:
+        rc = args.run(args)
+    except (UserError, DataError, FileNotFoundError, FileExistsError, PermissionError) as e:
+        print(f"mambaplace {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
