@@ -1,0 +1,53 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mambaplace_jax.eval import metrics
+from mambaplace_jax.train import losses
+
+
+def _naive_contrastive(t, c, tau):
+    t = t / np.linalg.norm(t, axis=1, keepdims=True)
+    c = c / np.linalg.norm(c, axis=1, keepdims=True)
+    s = np.exp(t @ c.T / tau)
+    per = [-np.log(s[i, i] / s[:, i].sum()) - np.log(s[i, i] / s[i, :].sum()) for i in range(len(t))]
+    return np.mean(per)
+
+
+def test_contrastive_matches_reference_formula_and_ignores_padding():
+    rng = np.random.default_rng(0)
+    t, c = rng.normal(size=(6, 8)), rng.normal(size=(6, 8))
+    with jax.enable_x64(True):
+        got = losses.contrastive_loss(jnp.asarray(t), jnp.asarray(c), jnp.ones(6, bool), 0.1)
+    np.testing.assert_allclose(float(got), _naive_contrastive(t, c, 0.1), rtol=1e-5)
+    valid = np.array([1, 1, 1, 1, 0, 0], bool)
+    got = losses.contrastive_loss(jnp.asarray(t, jnp.float32), jnp.asarray(c, jnp.float32),
+                                  jnp.asarray(valid), 0.1)
+    np.testing.assert_allclose(float(got), _naive_contrastive(t[:4], c[:4], 0.1), rtol=1e-5)
+    g = jax.grad(lambda x: losses.contrastive_loss(x, jnp.asarray(c, jnp.float32),
+                                                   jnp.asarray(valid), 0.1))(jnp.asarray(t, jnp.float32))
+    assert np.isfinite(np.asarray(g)).all() and np.abs(np.asarray(g)[4:]).max() == 0
+
+
+def test_offset_and_cross_entropy():
+    pred, tgt = jnp.array([[0.1, 0.2], [0.5, 0.5]]), jnp.array([[0.0, 0.0], [9.0, 9.0]])
+    got = losses.offset_loss(pred, tgt, jnp.array([True, False]))
+    np.testing.assert_allclose(float(got), 5 * (0.01 + 0.04) / 2, rtol=1e-6)
+    logits = jnp.array([[2.0, 0.0], [0.0, 1.0]])
+    got = losses.cross_entropy(logits, jnp.array([0, 1]), jnp.array([True, True]))
+    want = -np.mean([np.log(np.exp(2) / (np.exp(2) + 1)), np.log(np.e / (1 + np.e))])
+    np.testing.assert_allclose(float(got), want, rtol=1e-6)
+
+
+def test_retrieval_and_localization_recall():
+    text = np.eye(3, 4)
+    cells = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0.9, 0.1, 0, 0]], np.float32)
+    top = metrics.top_k_cells(text, cells, 3)
+    assert top[0].tolist() == [0, 3, 1]  # ties: lower index first
+    r = metrics.retrieval_recall(top, np.array([3, 2, 0]), ks=(1, 3))
+    assert r == {"1": 1 / 3, "3": 1.0}
+    pred = np.array([[[0, 0], [3, 4]], [[20, 0], [1, 0]]], float)
+    pose = np.array([[3, 0], [0, 0]], float)
+    same = np.array([[True, True], [True, False]])
+    loc = metrics.localization_recall(pred, pose, same, ks=(1, 2), threshs=(3, 5))
+    assert loc == {"1": {"3": 0.5, "5": 0.5}, "2": {"3": 0.5, "5": 0.5}}
