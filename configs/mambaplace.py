@@ -1,0 +1,7 @@
+"""The `mambaplace` family (see DESIGN.md). `--config configs/mambaplace.py:SIZE`, SIZE tiny | small | paper."""
+
+from mambaplace_jax.config import base_config
+
+
+def get_config(size: str = "small"):
+    return base_config("mambaplace", size)

@@ -1,0 +1,7 @@
+"""The `mambaplace_release` family (see DESIGN.md). `--config configs/mambaplace_release.py:SIZE`, SIZE tiny | small | paper."""
+
+from mambaplace_jax.config import base_config
+
+
+def get_config(size: str = "small"):
+    return base_config("mambaplace_release", size)

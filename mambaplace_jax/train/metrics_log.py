@@ -1,0 +1,75 @@
+"""Metrics out of a run: one JSON object per line in ``metrics.jsonl``, TensorBoard events, PNG curves."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+
+class MetricsLog:
+    """Appends rows to ``<workdir>/metrics.jsonl`` and mirrors scalars to TensorBoard.
+
+    A resumed run appends to the same file; ``rows()`` reads it back (the plots use it).
+    """
+
+    def __init__(self, workdir: str | os.PathLike, *, tensorboard: bool = True):
+        self.path = Path(workdir) / "metrics.jsonl"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter  # light, no TensorFlow needed
+
+            self._tb = SummaryWriter(str(Path(workdir) / "tensorboard"))
+
+    def write(self, row: dict[str, Any]) -> None:
+        """``row`` must hold ``step`` and ``stage``; other numeric entries become scalars."""
+        clean = {k: (float(v) if hasattr(v, "__float__") and not isinstance(v, (bool, int, str))
+                     else v) for k, v in row.items()}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(clean, sort_keys=True) + "\n")
+        if self._tb is not None:
+            prefix = clean.get("split", "train")
+            for k, v in clean.items():
+                if k not in ("step", "epoch") and isinstance(v, (int, float)) and math.isfinite(v):
+                    self._tb.add_scalar(f"{clean['stage']}/{prefix}/{k}", v, clean["step"])
+
+    def rows(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        return [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def plot_curves(rows: list[dict], out_png: str | os.PathLike, *, stage: str) -> None:
+    """Training loss and validation metrics against step, one panel each, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in rows if r.get("stage") == stage]
+    train = [r for r in rows if r.get("split", "train") == "train" and "loss" in r]
+    val = [r for r in rows if r.get("split") == "val"]
+    val_keys = sorted({k for r in val for k, v in r.items()
+                       if isinstance(v, (int, float)) and k not in ("step", "epoch")})
+    fig, axes = plt.subplots(1, 1 + bool(val_keys), figsize=(11 if val_keys else 6, 4),
+                             squeeze=False)
+    ax = axes[0, 0]
+    ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8)
+    ax.set(xlabel="step", ylabel="train loss", title=f"{stage}: training loss")
+    if val_keys:
+        ax = axes[0, 1]
+        for k in val_keys:
+            ax.plot([r["step"] for r in val if k in r], [r[k] for r in val if k in r], marker="o",
+                    label=k)
+        ax.set(xlabel="step", title=f"{stage}: validation")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
