@@ -1,0 +1,311 @@
+"""Selective scans and Mamba mixers against plain recurrences (no torch needed)."""
+
+import contextlib
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from mambaplace_jax.nn import ssm
+from mambaplace_jax.nn.mamba import Mamba, Mamba2, load_torch_state_dict
+
+MODES = ssm.SCAN_MODES
+TOL = {np.float32: 1e-5, np.float64: 1e-10}
+
+
+def _x64(dtype):
+    return jax.enable_x64(True) if dtype == np.float64 else contextlib.nullcontext()
+
+
+# ----------------------------------------------------------------------------- references
+
+
+def _s6_numpy(x, delta, A, B, C, D, *, reverse=False, mask=None):
+    """Plain float64 loop of h_t = exp(delta_t A) h_{t-1} + delta_t B_t x_t; masked steps skip."""
+    x, delta, A, B, C, D = (np.asarray(v, np.float64) for v in (x, delta, A, B, C, D))
+    batch, length, d = x.shape
+    h = np.zeros((batch, d, A.shape[1]))
+    y = np.zeros_like(x)
+    for t in range(length - 1, -1, -1) if reverse else range(length):
+        upd = np.exp(delta[:, t, :, None] * A) * h + (delta[:, t] * x[:, t])[:, :, None] * B[:, t, None, :]
+        h = upd if mask is None else np.where(mask[:, t, None, None], upd, h)
+        y[:, t] = np.einsum("bdn,bn->bd", h, C[:, t]) + D * x[:, t]
+    return y
+
+
+def _ssd_numpy(x, dt, A, B, C, D, *, reverse=False, mask=None):
+    """Plain float64 loop for the scalar-decay-per-head (Mamba-2) recurrence."""
+    x, dt, A, B, C, D = (np.asarray(v, np.float64) for v in (x, dt, A, B, C, D))
+    batch, length, nheads, headdim = x.shape
+    rep = nheads // B.shape[2]
+    B, C = np.repeat(B, rep, axis=2), np.repeat(C, rep, axis=2)
+    h = np.zeros((batch, nheads, headdim, B.shape[-1]))
+    y = np.zeros_like(x)
+    for t in range(length - 1, -1, -1) if reverse else range(length):
+        a = np.exp(dt[:, t] * A)[:, :, None, None]
+        upd = a * h + (dt[:, t, :, None] * x[:, t])[..., None] * B[:, t, :, None, :]
+        h = upd if mask is None else np.where(mask[:, t, None, None, None], upd, h)
+        y[:, t] = np.einsum("bhpn,bhn->bhp", h, C[:, t]) + D[:, None] * x[:, t]
+    return y
+
+
+def _loop_jnp(step_fn, state0, inputs, reverse):
+    """Unrolled Python loop over time (differentiable reference for the gradients)."""
+    length = inputs[0].shape[1]
+    h, ys = state0, [None] * length
+    for t in range(length - 1, -1, -1) if reverse else range(length):
+        y, h = step_fn(h, *(v[:, t] for v in inputs))
+        ys[t] = y
+    return jnp.stack(ys, axis=1)
+
+
+def _s6_inputs(rng, dtype, batch=2, length=7, d=3, n=4):
+    x = rng.normal(size=(batch, length, d))
+    delta = np.log1p(np.exp(rng.normal(size=(batch, length, d))))  # softplus > 0
+    A = -np.exp(rng.normal(size=(d, n)))
+    B, C = rng.normal(size=(batch, length, n)), rng.normal(size=(batch, length, n))
+    D = rng.normal(size=(d,))
+    return tuple(v.astype(dtype) for v in (x, delta, A, B, C, D))
+
+
+def _ssd_inputs(rng, dtype, batch=2, length=6, nheads=4, headdim=3, ngroups=2, n=5):
+    x = rng.normal(size=(batch, length, nheads, headdim))
+    dt = np.log1p(np.exp(rng.normal(size=(batch, length, nheads))))
+    A = -np.exp(rng.normal(size=(nheads,)))
+    B = rng.normal(size=(batch, length, ngroups, n))
+    C = rng.normal(size=(batch, length, ngroups, n))
+    D = rng.normal(size=(nheads,))
+    return tuple(v.astype(dtype) for v in (x, dt, A, B, C, D))
+
+
+# ----------------------------------------------------------------------------- scans
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("reverse", [False, True])
+@pytest.mark.parametrize("mode", MODES)
+def test_s6_forward_matches_numpy(mode, reverse, dtype):
+    args = _s6_inputs(np.random.default_rng(0), dtype)
+    with _x64(dtype):
+        y = jax.jit(lambda *a: ssm.selective_scan(*a, mode=mode, reverse=reverse))(*args)
+        assert y.dtype == dtype
+        np.testing.assert_allclose(y, _s6_numpy(*args, reverse=reverse), rtol=TOL[dtype], atol=TOL[dtype])
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("reverse", [False, True])
+@pytest.mark.parametrize("mode", MODES)
+def test_ssd_forward_matches_numpy(mode, reverse, dtype):
+    args = _ssd_inputs(np.random.default_rng(1), dtype)
+    with _x64(dtype):
+        y = jax.jit(lambda *a: ssm.selective_scan_ssd(*a, mode=mode, reverse=reverse))(*args)
+        assert y.dtype == dtype and y.shape == args[0].shape
+        np.testing.assert_allclose(y, _ssd_numpy(*args, reverse=reverse), rtol=TOL[dtype], atol=TOL[dtype])
+
+
+def _grads(fn, args, weight):
+    return jax.jit(jax.grad(lambda *a: jnp.sum(fn(*a) * weight), argnums=tuple(range(len(args)))))(*args)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("reverse", [False, True])
+@pytest.mark.parametrize("variant", ["s6", "ssd"])
+def test_gradients_match_python_loop(variant, reverse, dtype):
+    rng = np.random.default_rng(2)
+    if variant == "s6":
+        args, scan, step = _s6_inputs(rng, dtype), ssm.selective_scan, ssm.selective_scan_step
+        state_shape = lambda x, A: (x.shape[0], x.shape[2], A.shape[1])  # noqa: E731
+    else:
+        args, scan, step = _ssd_inputs(rng, dtype), ssm.selective_scan_ssd, ssm.selective_scan_ssd_step
+        state_shape = lambda x, A: (*x.shape[:1], *x.shape[2:], args[3].shape[-1])  # noqa: E731
+    weight = rng.normal(size=args[0].shape).astype(dtype)
+    with _x64(dtype):
+
+        def loop(x, delta, A, B, C, D):
+            h0 = jnp.zeros(state_shape(x, A), dtype)
+            return _loop_jnp(lambda h, *v: step(h, v[0], v[1], A, v[2], v[3], D), h0, (x, delta, B, C), reverse)
+
+        want = _grads(loop, args, weight)
+        for mode in MODES:
+            for checkpoint in (False, True) if not reverse else (False,):
+                got = _grads(lambda *a: scan(*a, mode=mode, reverse=reverse, checkpoint=checkpoint), args, weight)
+                for g, w in zip(got, want, strict=True):
+                    np.testing.assert_allclose(g, w, rtol=TOL[dtype], atol=TOL[dtype])
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+@pytest.mark.parametrize("mode", MODES)
+def test_masked_steps_keep_state(mode, reverse):
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        args = _s6_inputs(rng, np.float64, length=9)
+        mask = rng.random(args[0].shape[:2]) > 0.4
+        mask[:, 0] = False  # a masked first step must leave h_0 = 0
+        scan = jax.jit(ssm.selective_scan, static_argnames=("mode", "reverse"))
+        y = scan(*args, mode=mode, reverse=reverse, mask=jnp.asarray(mask))
+        np.testing.assert_allclose(y, _s6_numpy(*args, reverse=reverse, mask=mask), rtol=1e-10, atol=1e-10)
+        # Real steps equal a scan over the compressed sequence (here for batch row 0).
+        keep = mask[0]
+        sub = [v[:1, keep] if v.ndim == 3 else v for v in args]
+        np.testing.assert_allclose(
+            y[0, keep], scan(*sub, mode=mode, reverse=reverse)[0], rtol=1e-10, atol=1e-10
+        )
+        sargs = _ssd_inputs(rng, np.float64)
+        smask = rng.random(sargs[0].shape[:2]) > 0.4
+        scan_ssd = jax.jit(ssm.selective_scan_ssd, static_argnames=("mode", "reverse"))
+        y = scan_ssd(*sargs, mode=mode, reverse=reverse, mask=jnp.asarray(smask))
+        np.testing.assert_allclose(y, _ssd_numpy(*sargs, reverse=reverse, mask=smask), rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_mask_before_exp_gives_finite_gradients(mode):
+    x, delta, A, B, C, D = _s6_inputs(np.random.default_rng(4), np.float32)
+    mask = np.ones(x.shape[:2], bool)
+    mask[:, 3:5] = False
+    delta = delta.copy()
+    delta[:, 3:5] = -1e30  # garbage at padded steps: exp(delta*A) would overflow to inf
+    grads = _grads(
+        lambda *a: ssm.selective_scan(*a, mode=mode, mask=jnp.asarray(mask)), (x, delta, A, B, C, D), 1.0
+    )
+    for g in grads:
+        assert np.all(np.isfinite(g))
+    np.testing.assert_array_equal(grads[1][:, 3:5], 0.0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_low_precision_inputs_scan_in_float32(mode):
+    args = _s6_inputs(np.random.default_rng(5), np.float32, length=16)
+    low = tuple(jnp.asarray(v, jnp.bfloat16) for v in args)
+    scan = jax.jit(ssm.selective_scan, static_argnames="mode")
+    y = scan(*low, mode=mode)
+    assert y.dtype == jnp.bfloat16
+    want = scan(*(v.astype(jnp.float32) for v in low), mode=mode)
+    # Only the final cast rounds: the result is the float32 result rounded to bfloat16.
+    np.testing.assert_array_equal(np.asarray(y, np.float32), np.asarray(want.astype(jnp.bfloat16), np.float32))
+
+
+def test_default_mode_and_bad_mode():
+    assert ssm.default_scan_mode("cpu") == "sequential"
+    assert ssm.default_scan_mode("gpu") == ssm.default_scan_mode("tpu") == "associative"
+    with pytest.raises(ValueError, match="unknown scan mode"):
+        ssm.selective_scan(*_s6_inputs(np.random.default_rng(0), np.float32), mode="parallel")
+
+
+# ----------------------------------------------------------------------------- mixers
+
+
+@functools.cache
+def _mamba_split(kind):
+    # Eager init is slow on a loaded 2-core machine; build each kind once and re-merge.
+    if kind == "mamba":
+        m = Mamba(16, d_state=8, d_conv=4, expand=2, rngs=nnx.Rngs(0))
+    else:
+        m = Mamba2(16, d_state=8, d_conv=4, expand=2, headdim=8, ngroups=2, rngs=nnx.Rngs(0))
+    return nnx.split(m)
+
+
+def _mamba(kind, mode=None, seed=None):
+    """A tiny mixer; with ``seed``, every parameter (A_log, D, norm weight, biases) is perturbed
+    so that no term hides behind an identity init."""
+    graphdef, state = _mamba_split(kind)
+    if seed is not None:
+        rng = np.random.default_rng(seed)
+        state = jax.tree.map(lambda v: v + 0.3 * rng.normal(size=v.shape).astype(v.dtype), state)
+    m = nnx.merge(graphdef, state)
+    m.scan_mode = mode
+    return m
+
+
+def _apply(module, x, mask=None):
+    """Jitted forward (one compile instead of many eager ops)."""
+    graphdef, state = nnx.split(module)
+    return jax.jit(lambda s, x, mask: nnx.merge(graphdef, s)(x, mask=mask))(state, x, mask)
+
+
+@pytest.mark.parametrize("kind", ["mamba", "mamba2"])
+def test_step_reproduces_forward(kind):
+    m = _mamba(kind, "sequential", seed=0)
+    x = jax.random.normal(jax.random.key(1), (2, 11, 16))
+    y = _apply(m, x)
+    step = nnx.jit(lambda m, x_t, c: m.step(x_t, c))
+    cache, ys = m.init_cache(2), []
+    for t in range(x.shape[1]):
+        y_t, cache = step(m, x[:, t], cache)
+        ys.append(y_t)
+    np.testing.assert_allclose(jnp.stack(ys, 1), y, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["mamba", "mamba2"])
+def test_modes_agree_in_module_forward_and_grad(kind):
+    x = jax.random.normal(jax.random.key(2), (2, 10, 16))
+    outs = []
+    for mode in MODES:
+        m = _mamba(kind, mode, seed=1)
+        graphdef, params = nnx.split(m)
+
+        def loss(p, x):
+            return jnp.sum(nnx.merge(graphdef, p)(x) ** 2)
+
+        outs.append(jax.jit(jax.value_and_grad(loss))(params, x))
+    (l0, g0), (l1, g1) = outs
+    np.testing.assert_allclose(l0, l1, rtol=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5), g0, g1)
+
+
+@pytest.mark.parametrize("kind", ["mamba", "mamba2"])
+def test_right_padding_mask_equals_unpadded_run(kind):
+    m = _mamba(kind, seed=2)
+    x = jax.random.normal(jax.random.key(3), (2, 9, 16))
+    lengths = np.array([9, 5])
+    mask = np.arange(9)[None] < lengths[:, None]
+    y = _apply(m, x, jnp.asarray(mask))
+    np.testing.assert_allclose(y[0], _apply(m, x[:1])[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(y[1, :5], _apply(m, x[1:, :5])[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(y[1, 5:], 0.0)
+
+
+def test_mamba_reference_init():
+    m = _mamba("mamba")
+    assert m.dt_rank == 1 and m.d_inner == 32
+    np.testing.assert_allclose(m.A_log[...], np.log(np.tile(np.arange(1, 9), (32, 1))), rtol=1e-7)
+    np.testing.assert_array_equal(m.D[...], 1.0)
+    dt = jax.nn.softplus(m.dt_proj.bias[...])
+    assert np.all(dt >= 1e-3 * (1 - 1e-5)) and np.all(dt <= 0.1 * (1 + 1e-5))
+    assert np.abs(m.dt_proj.kernel[...]).max() <= 1.0  # dt_rank ** -0.5
+    assert m.conv1d.kernel.shape == (4, 1, 32) and np.abs(m.conv1d.kernel[...]).max() <= 0.5
+    assert np.abs(m.in_proj.kernel[...]).max() <= 16**-0.5  # torch default uniform(1/sqrt(fan_in))
+    m2 = _mamba("mamba2")
+    assert m2.nheads == 4 and m2.conv_dim == 32 + 2 * 2 * 8
+    assert m2.in_proj.kernel.shape == (16, 32 + m2.conv_dim + 4)
+    a = np.exp(m2.A_log[...])
+    assert np.all((a >= 1) & (a <= 16))
+    dt = jax.nn.softplus(m2.dt_bias[...])
+    assert np.all(dt >= 1e-3 * (1 - 1e-5)) and np.all(dt <= 0.1 * (1 + 1e-5))
+    np.testing.assert_array_equal(m2.norm.weight[...], 1.0)
+
+
+def test_load_torch_state_dict_is_strict_and_transposes():
+    m = Mamba(16, d_state=4, rngs=nnx.Rngs(0))
+    rng = np.random.default_rng(0)
+    sd = {
+        "in_proj.weight": rng.normal(size=(64, 16)),
+        "conv1d.weight": rng.normal(size=(32, 1, 4)),
+        "conv1d.bias": rng.normal(size=(32,)),
+        "x_proj.weight": rng.normal(size=(1 + 8, 32)),
+        "dt_proj.weight": rng.normal(size=(32, 1)),
+        "dt_proj.bias": rng.normal(size=(32,)),
+        "A_log": rng.normal(size=(32, 4)),
+        "D": rng.normal(size=(32,)),
+        "out_proj.weight": rng.normal(size=(16, 32)),
+    }
+    sd = {k: v.astype(np.float32) for k, v in sd.items()}
+    load_torch_state_dict(m, sd)
+    np.testing.assert_array_equal(m.in_proj.kernel[...], sd["in_proj.weight"].T)
+    np.testing.assert_array_equal(m.conv1d.kernel[:, 0, :], sd["conv1d.weight"][:, 0, :].T)
+    with pytest.raises(KeyError, match="missing"):
+        load_torch_state_dict(m, {k: v for k, v in sd.items() if k != "D"})
+    with pytest.raises(ValueError, match="does not fit"):
+        load_torch_state_dict(m, {**sd, "D": np.zeros(31, np.float32)})
