@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from mambaplace_jax.text import t5 as t5_lib
+from mambaplace_jax.convert.torch_state import torch_param_table, torch_state_dict
+from mambaplace_jax.text.feature_cache import T5FeatureCache
 from mambaplace_jax.text.t5 import (T5CheckpointNotFoundError, T5Config, T5Encoder,
                                     load_t5_encoder, relative_position_bucket)
 from mambaplace_jax.text.t5_tokenizer import T5Tokenizer
@@ -77,15 +78,16 @@ def test_config_reads_hf_json_and_rejects_unknown_activation(tmp_path):
 
 def test_parameter_names_mirror_hf():
     cfg = T5Config(vocab_size=20, d_model=8, d_kv=2, d_ff=16, num_layers=3, num_heads=4)
-    table = t5_lib.t5_name_table(T5Encoder(cfg, rngs=nnx.Rngs(0)))
+    table = torch_param_table(T5Encoder(cfg, rngs=nnx.Rngs(0)))
     assert "shared.weight" in table and "encoder.final_layer_norm.weight" in table
     bias = [k for k in table if "relative_attention_bias" in k]
     assert bias == ["encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight"]
-    assert table["encoder.block.2.layer.0.SelfAttention.q.weight"] == (
-        ("encoder", "block", 2, "layer", 0, "SelfAttention", "q", "kernel"), True)
-    assert table["shared.weight"] == (("shared", "embedding"), False)
+    q = table["encoder.block.2.layer.0.SelfAttention.q.weight"]
+    assert q.path == ("encoder", "block", 2, "layer", 0, "SelfAttention", "q", "kernel")
+    assert q.transform.name == "transpose"
+    assert table["shared.weight"] == (("shared", "embedding"), None)
     assert len(table) == 2 + 1 + 3 * 8  # shared, final norm, bias; per block q k v o ln wi wo ln
-    gated = t5_lib.t5_name_table(
+    gated = torch_param_table(
         T5Encoder(T5Config(vocab_size=20, d_model=8, d_kv=2, d_ff=16, num_layers=1, num_heads=4,
                            feed_forward_proj="gated-gelu"), rngs=nnx.Rngs(0)))
     assert {"encoder.block.0.layer.1.DenseReluDense.wi_0.weight",
@@ -213,6 +215,22 @@ def test_pytorch_model_bin_loads_and_full_checkpoints_drop_the_decoder(tmp_path)
 
 
 @pytest.mark.torch
+def test_bfloat16_safetensors_load_as_float32(tmp_path):
+    torch = pytest.importorskip("torch")
+    from safetensors.torch import save_file
+
+    hf = _hf_encoder(tmp_path, "gated-gelu", seed=2)
+    bf16 = {k: v.to(torch.bfloat16).contiguous() for k, v in hf.state_dict().items()
+            if k != "encoder.embed_tokens.weight"}
+    save_file(bf16, tmp_path / "model.safetensors")
+    model, _ = load_t5_encoder(tmp_path)
+    wo = np.asarray(model.encoder.block[1].layer[1].DenseReluDense.wo.kernel[...])
+    assert wo.dtype == np.float32
+    np.testing.assert_array_equal(
+        wo, bf16["encoder.block.1.layer.1.DenseReluDense.wo.weight"].float().numpy().T)
+
+
+@pytest.mark.torch
 def test_strict_loading_lists_bad_keys_and_shapes(tmp_path):
     torch = pytest.importorskip("torch")
     hf = _hf_encoder(tmp_path / "ok", "relu")
@@ -227,12 +245,12 @@ def test_strict_loading_lists_bad_keys_and_shapes(tmp_path):
 
     base = {k: v.clone() for k, v in hf.state_dict().items()}
     extra = dict(base, **{"encoder.block.0.layer.0.SelfAttention.extra.weight": torch.zeros(2)})
-    with pytest.raises(ValueError, match=r"unexpected keys: \['encoder.block.0.layer.0."
-                                         r"SelfAttention.extra.weight'\]"):
+    with pytest.raises(ValueError, match=r"unused source keys \(1\):\n +encoder.block.0.layer.0."
+                                         r"SelfAttention.extra.weight"):
         load_t5_encoder(write("extra", extra))
     missing = {k: v for k, v in base.items() if "block.1.layer.1.DenseReluDense.wo" not in k}
-    with pytest.raises(ValueError, match=r"missing keys: \['encoder.block.1.layer.1."
-                                         r"DenseReluDense.wo.weight'\]"):
+    with pytest.raises(ValueError, match=r"missing target keys \(1\):\n +encoder.block.1.layer.1."
+                                         r"DenseReluDense.wo.weight"):
         load_t5_encoder(write("missing", missing))
     wrong = dict(base, **{"encoder.final_layer_norm.weight": torch.ones(31)})
     with pytest.raises(ValueError, match="encoder.final_layer_norm.weight"):
@@ -292,3 +310,128 @@ def test_tokenizer_spiece_without_transformers(tmp_path):
     assert (ids[mask == 0] == 0).all() and 2 not in ids[:2]  # pad 0, no <unk>
     with pytest.raises(TypeError):
         tok.encode("one string")
+
+
+# ---------------------------------------------------------------------------------------------
+# Frozen-feature cache (numpy-built checkpoint: no torch needed)
+
+
+def _numpy_checkpoint(directory, seed=0, vocab_size=200):
+    """A tiny random checkpoint in HF layout (config.json, model.safetensors, spiece.model)."""
+    from safetensors.numpy import save_file
+
+    os.makedirs(directory, exist_ok=True)
+    cfg = T5Config(vocab_size=vocab_size, d_model=16, d_kv=4, d_ff=32, num_layers=2, num_heads=4)
+    model = T5Encoder(cfg, rngs=nnx.Rngs(seed))
+    save_file(torch_state_dict(model), os.path.join(directory, "model.safetensors"))
+    hf_like = {f: getattr(cfg, f) for f in ("vocab_size", "d_model", "d_kv", "d_ff", "num_layers",
+                                             "num_heads", "feed_forward_proj")}
+    with open(os.path.join(directory, "config.json"), "w") as f:
+        json.dump(dict(hf_like, model_type="t5", dropout_rate=0.1), f)
+    _train_spiece(os.path.join(directory, "spiece.model"), vocab_size=vocab_size)
+    return model
+
+
+@pytest.fixture
+def ckpt(tmp_path):
+    model = _numpy_checkpoint(tmp_path / "t5")
+    return tmp_path / "t5", model
+
+
+def _direct(model, directory, sentences, max_length):
+    tok = T5Tokenizer.from_directory(directory)
+    ids, mask = tok.encode_batch(sentences, max_length=max_length)
+    return np.asarray(model(jnp.asarray(ids), jnp.asarray(mask))), mask
+
+
+def test_numpy_checkpoint_round_trips_through_load(ckpt):
+    directory, model = ckpt
+    loaded, _ = load_t5_encoder(directory)
+    ids = jnp.asarray(np.arange(24, dtype=np.int32).reshape(2, 12) % 200)
+    np.testing.assert_array_equal(np.asarray(loaded(ids)), np.asarray(model(ids)))
+
+
+def test_feature_cache_computes_each_sentence_once_and_reloads(ckpt, tmp_path):
+    directory, model = ckpt
+    cache_dir = tmp_path / "cache"
+    cache = T5FeatureCache(cache_dir, directory, max_length=48, batch_size=2)
+    tok, mask = cache.features(SENTENCES[:3] + SENTENCES[:1])  # a repeat is encoded once
+    assert (cache.num_encoded, cache.num_encoder_calls) == (3, 2)
+    assert tok.shape == (4, 48, 16) and tok.dtype == np.float32 and mask.dtype == np.int32
+    np.testing.assert_array_equal(tok[3], tok[0])
+    ref, ref_mask = _direct(model, directory, SENTENCES, 48)
+    np.testing.assert_allclose(tok[:3], ref[:3], atol=1e-6, rtol=1e-6)
+    np.testing.assert_array_equal(mask[:3], ref_mask[:3])
+    feats, m = cache.encode_all(SENTENCES)  # only the 2 new ones are computed
+    assert cache.num_encoded == 5 and len(cache) == 5 and SENTENCES[4] in cache
+    np.testing.assert_allclose(feats, ref, atol=1e-6, rtol=1e-6)
+    np.testing.assert_array_equal(m, ref_mask)
+    with pytest.raises(ValueError, match="unique"):
+        cache.encode_all(SENTENCES + SENTENCES[:1])
+
+    again = T5FeatureCache(cache_dir, directory, max_length=48, batch_size=2)
+    feats2, m2 = again.encode_all(SENTENCES[::-1])
+    assert (again.num_encoded, again.num_encoder_calls, again._encode) == (0, 0, None)
+    np.testing.assert_array_equal(feats2, feats[::-1])
+    np.testing.assert_array_equal(m2, m[::-1])
+    assert not [n for n in os.listdir(again.directory) if n.endswith(".partial")]
+
+    # Another length, dtype or checkpoint is another cache.
+    half = T5FeatureCache(cache_dir, directory, max_length=48, dtype="float16")
+    f16, _ = half.features(SENTENCES[:2])
+    assert half.num_encoded == 2 and f16.dtype == np.float16
+    np.testing.assert_allclose(f16.astype(np.float32), ref[:2], atol=1e-2, rtol=1e-2)
+    _numpy_checkpoint(directory, seed=1)  # new weights, same file names
+    other = T5FeatureCache(cache_dir, directory, max_length=48, batch_size=2)
+    assert other.directory != cache.directory and len(other) == 0
+
+
+def _damage(path, how, arrays):
+    """Corrupts a shard file: bytes flipped in place, cut in half, or data changed under an
+    intact zip (so that only the shard's own checksum can notice)."""
+    if how == "tamper":
+        np.savez(path, **dict(arrays, features=arrays["features"] + np.float32(1e-3)))
+        return
+    with open(path, "rb") as f:
+        data = bytearray(f.read())
+    if how == "flip":  # sizes and zip directory intact
+        mid = len(data) // 2
+        data[mid:mid + 8] = bytes(b ^ 0xFF for b in data[mid:mid + 8])
+    else:
+        data = data[:len(data) // 2]
+    with open(path, "wb") as f:
+        f.write(data)
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "tamper"])
+def test_feature_cache_detects_a_corrupt_shard(ckpt, tmp_path, damage, caplog):
+    directory, model = ckpt
+    cache = T5FeatureCache(tmp_path / "cache", directory, max_length=48, batch_size=4,
+                           shard_size=2)
+    good, _ = cache.encode_all(SENTENCES)
+    shards = sorted(n for n in os.listdir(cache.directory) if n.startswith("shard-"))
+    assert len(shards) == 3  # 2 + 2 + 1 sentences
+    path = os.path.join(cache.directory, shards[0])
+    with np.load(path) as z:
+        damaged = len(z["sentences"])
+        arrays = {k: z[k] for k in z.files}
+    _damage(path, damage, arrays)
+
+    fresh = T5FeatureCache(tmp_path / "cache", directory, max_length=48, batch_size=4,
+                           shard_size=2)
+    with caplog.at_level("WARNING"):
+        feats, _ = fresh.encode_all(SENTENCES)
+    assert "corrupt" in caplog.text
+    assert damage != "tamper" or "checksum mismatch" in caplog.text
+    assert fresh.num_encoded == damaged  # exactly the damaged shard's sentences, recomputed
+    np.testing.assert_allclose(feats, good, atol=1e-6, rtol=1e-6)
+    assert os.path.exists(path + ".corrupt")
+    third = T5FeatureCache(tmp_path / "cache", directory, max_length=48, batch_size=4,
+                           shard_size=2)
+    third.encode_all(SENTENCES)
+    assert third.num_encoded == 0
+
+
+def test_feature_cache_needs_a_checkpoint(tmp_path):
+    with pytest.raises(T5CheckpointNotFoundError, match="--config.text.t5_dir"):
+        T5FeatureCache(tmp_path / "cache", tmp_path / "missing", max_length=8)

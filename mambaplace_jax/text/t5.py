@@ -33,6 +33,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from mambaplace_jax.convert.torch_state import (ConversionError, load_torch_state,
+                                                state_dict_from_file)
+
 # The config key the models read the checkpoint directory from.
 T5_DIR_CONFIG_KEY = "--config.text.t5_dir"
 SAFETENSORS_NAME = "model.safetensors"
@@ -158,7 +161,8 @@ def relative_position_bucket(relative_position: np.ndarray, *, bidirectional: bo
     # max(rel, 1) only avoids log(0); those entries are "small" and take the exact branch.
     ratio = np.maximum(rel, 1).astype(np.float32) / np.float32(max_exact)
     scale = np.float32(math.log(max_distance / max_exact))
-    large = max_exact + (np.log(ratio) / scale * np.float32(num_buckets - max_exact)).astype(np.int64)
+    steps = np.log(ratio) / scale * np.float32(num_buckets - max_exact)
+    large = max_exact + steps.astype(np.int64)  # truncation toward zero, as torch .to(long)
     large = np.minimum(large, num_buckets - 1)
     return (buckets + np.where(is_small, rel, large)).astype(np.int32)
 
@@ -326,30 +330,18 @@ class T5Encoder(nnx.Module):
 # Checkpoint loading
 
 
-def t5_name_table(model: T5Encoder) -> dict[str, tuple[tuple, bool]]:
-    """HF state-dict key -> (NNX parameter path, transpose?) for every parameter of ``model``.
-
-    The paths mirror HF names, so the key is the path joined by dots with the leaf renamed to
-    ``weight``; ``nnx.Linear`` kernels are the torch ``(out, in)`` weights transposed.
-    """
-    table = {}
-    for path, _ in nnx.to_flat_state(nnx.state(model, nnx.Param)):
-        key = ".".join(str(p) for p in path[:-1]) + ".weight"
-        table[key] = (tuple(path), path[-1] == "kernel")
-    return table
-
-
-# Keys of a full (encoder-decoder) checkpoint that the encoder does not use, by prefix.
-_IGNORED_PREFIXES = ("decoder.", "lm_head.")
+# Keys of a full (encoder-decoder) checkpoint that the encoder does not use.
+_IGNORED_KEYS = (r"decoder\..*", r"lm_head\..*")
 _TIED_EMBED_KEY = "encoder.embed_tokens.weight"
 
 
 def _fill_params(model: T5Encoder, state: Mapping[str, np.ndarray], source: str) -> None:
-    """Strictly copies an HF state dict into ``model``: every encoder key used, every param set."""
-    table = t5_name_table(model)
+    """Strictly copies an HF state dict into ``model``: every encoder key used, every param set.
+
+    The module's parameter paths mirror HF names, so the generic converter's default naming
+    (path joined by dots; ``nnx.Linear`` kernels are the transposed torch weights) is the table.
+    """
     state = dict(state)
-    for key in [k for k in state if k.startswith(_IGNORED_PREFIXES)]:
-        del state[key]  # decoder / LM head of a full T5 checkpoint: not part of the encoder
     tied = state.pop(_TIED_EMBED_KEY, None)  # tied with shared.weight; safetensors dedupes it
     if tied is not None:
         if "shared.weight" not in state:
@@ -357,26 +349,11 @@ def _fill_params(model: T5Encoder, state: Mapping[str, np.ndarray], source: str)
         elif not np.array_equal(np.asarray(tied), np.asarray(state["shared.weight"])):
             raise ValueError(f"{source}: {_TIED_EMBED_KEY} differs from shared.weight; "
                              "this encoder assumes they are tied")
-    missing = sorted(set(table) - set(state))
-    unexpected = sorted(set(state) - set(table))
-    if missing or unexpected:
-        raise ValueError(f"{source} does not match the T5 encoder built from config.json:\n"
-                         f"  missing keys: {missing}\n  unexpected keys: {unexpected}")
-    params = dict(nnx.to_flat_state(nnx.state(model, nnx.Param)))
-    wrong = []
-    new_values = {}
-    for key, (path, transpose) in table.items():
-        value = np.asarray(state[key])
-        value = value.T if transpose else value
-        target = params[path]
-        if value.shape != target.shape:
-            wrong.append(f"{key}: checkpoint {value.shape} vs model {target.shape}")
-        new_values[path] = value
-    if wrong:
-        raise ValueError(f"{source}: shape mismatch:\n  " + "\n  ".join(wrong))
-    for path, value in new_values.items():
-        target = params[path]
-        target.set_value(jnp.asarray(value, dtype=target.dtype))
+    try:
+        load_torch_state(model, state, ignore=_IGNORED_KEYS, strict=True)
+    except ConversionError as e:
+        raise ConversionError(f"{source} does not match the T5 encoder of its config.json: {e}",
+                              unused=e.unused, missing=e.missing, mismatched=e.mismatched) from e
 
 
 # safetensors dtypes that numpy lacks (safetensors.numpy raises on them); read raw instead.
@@ -413,18 +390,6 @@ def _read_safetensors(path: str) -> dict[str, np.ndarray]:
     return out
 
 
-def _read_torch_bin(path: str) -> dict[str, np.ndarray]:
-    try:
-        import torch
-    except ImportError as e:
-        raise ImportError(
-            f"{path} is a PyTorch pickle and reading it needs torch (the 'torch' extra); "
-            f"or save the checkpoint as {SAFETENSORS_NAME} instead") from e
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    return {k: v.detach().float().numpy() if v.dtype == torch.bfloat16 else v.detach().numpy()
-            for k, v in state.items()}
-
-
 def weight_files(directory: str | os.PathLike) -> list[str]:
     """The weight files ``load_t5_encoder`` reads from ``directory``, in preference order.
 
@@ -433,7 +398,8 @@ def weight_files(directory: str | os.PathLike) -> list[str]:
     """
     directory = os.fspath(directory)
     if not os.path.isdir(directory):
-        raise T5CheckpointNotFoundError(missing_checkpoint_message(directory, "does not exist"))
+        problem = "is not a directory" if os.path.exists(directory) else "does not exist"
+        raise T5CheckpointNotFoundError(missing_checkpoint_message(directory, problem))
     single = os.path.join(directory, SAFETENSORS_NAME)
     if os.path.isfile(single):
         return [single]
@@ -459,7 +425,8 @@ def load_t5_encoder(directory: str | os.PathLike) -> tuple[T5Encoder, T5Config]:
     Raises:
       T5CheckpointNotFoundError (a FileNotFoundError): no directory, config or weights; the
         message says what to download.
-      ValueError: the weights do not match the config (lists the keys).
+      ConversionError (a ValueError): the weights do not match the config; it lists the
+        unused and missing keys and the shape mismatches.
     """
     directory = os.fspath(directory)
     files = weight_files(directory)
@@ -469,7 +436,9 @@ def load_t5_encoder(directory: str | os.PathLike) -> tuple[T5Encoder, T5Config]:
     cfg = T5Config.from_json(config_path)
     state: dict[str, np.ndarray] = {}
     for path in files:
-        state.update(_read_torch_bin(path) if path.endswith(".bin") else _read_safetensors(path))
+        # .bin: torch.load(weights_only=True); needs torch, and says so when it is missing.
+        state.update(state_dict_from_file(path) if path.endswith(".bin")
+                     else _read_safetensors(path))
     # Abstract (shape-only) module: no random init of weights that are all overwritten below.
     model = nnx.eval_shape(lambda: T5Encoder(cfg, rngs=nnx.Rngs(0)))
     _fill_params(model, state, source=", ".join(files))
