@@ -97,7 +97,8 @@ def dumps(obj, protocol: int, numpy_major: int, monkeypatch) -> bytes:
         assert b"numpy._core" in data or protocol == 5 and b"numpy" in data
         return data
     with monkeypatch.context() as m:
-        np1 = {"_reconstruct": _numpy1_module(m, "numpy.core.multiarray", ["_reconstruct", "scalar"]),
+        np1 = {"_reconstruct": _numpy1_module(m, "numpy.core.multiarray",
+                                              ["_reconstruct", "scalar"]),
                "_frombuffer": _numpy1_module(m, "numpy.core.numeric", ["_frombuffer"])}
         np1["scalar"] = np1["_reconstruct"]
 
@@ -264,7 +265,8 @@ def _evil_pickles(marker):
     touch = ["touch", str(marker)]
     return [
         (b"cos\nsystem\n(S'touch " + str(marker).encode() + b"'\ntR.", "os.system"),
-        (pickle.dumps(Reduce(os.system, f"touch {marker}"), protocol=4), f"{os.system.__module__}.system"),
+        (pickle.dumps(Reduce(os.system, f"touch {marker}"), protocol=4),
+         f"{os.system.__module__}.system"),
         (pickle.dumps(Reduce(eval, _marker_cmd(marker)), protocol=0), "builtins.eval"),
         (pickle.dumps(Reduce(eval, _marker_cmd(marker)), protocol=5), "builtins.eval"),
         (pickle.dumps(Reduce(subprocess.Popen, touch), protocol=2), "subprocess.Popen"),
@@ -309,9 +311,13 @@ def test_reconstruction_helpers_refuse_other_uses(mods):
            b"(I0\ntS'b'\ntR.")
     with pytest.raises(store.DataError, match="only numpy.ndarray"):
         unpickle.loads(bad, name="x.pkl")
-    assert cell_cls  # the real class exists, yet the loaded one is always the stand-in
-    data = pickle.dumps(_bag(cell_cls, id="0000_00000"), protocol=0)
-    assert type(unpickle.loads(data)) is unpickle.Cell
+    # numpy.ndarray is only a marker for _reconstruct, never called (e.g. to allocate)
+    with pytest.raises(store.DataError, match="not callable"):
+        unpickle.loads(b"cnumpy\nndarray\n((I1000\ntI1\ntR.", name="x.pkl")
+    # the test's real class is pickled, yet what comes back is always the stand-in
+    for protocol in (0, 2, 5):
+        back = unpickle.loads(pickle.dumps(_bag(cell_cls, id="0000_00000"), protocol=protocol))
+        assert type(back) is unpickle.Cell and vars(back) == {"id": "0000_00000"}
 
 
 def test_malicious_scene_file_is_refused_and_nothing_written(tmp_path, mods):
@@ -427,6 +433,8 @@ def test_errors_name_file_record_and_field(tmp_path, mods):
      "descriptions[0].offset_center"),
     (lambda c, p: p[0].descriptions.pop(), "descriptions"),
     (lambda c, p: setattr(p[0], "cell_id", "0000_00042"), "cell_id"),
+    (lambda c, p: setattr(p[0], "described_by", "x" * 17), "described_by"),
+    (lambda c, p: setattr(c[0], "id", "0000_" + "9" * 28), "id"),
 ])
 def test_conversion_checks(tmp_path, mods, mutate, field):
     cells, poses = to_pickled(make_scene(TRAIN), mods[MODULES[0]])
@@ -439,7 +447,24 @@ def test_conversion_checks(tmp_path, mods, mutate, field):
     with pytest.raises(store.DataError) as e:
         k3.import_kitti360pose(src, tmp_path / "out")
     assert e.value.field == field, str(e.value)
-    assert e.value.record in ("cell 0000_00000", "pose 0"), str(e.value)
+    assert e.value.record in (f"cell {cells[0].id}", "pose 0"), str(e.value)
+
+
+def test_empty_object_is_a_record_error(tmp_path, mods):
+    """An object without points (here the very last one) is named, not a crash."""
+    cells, poses = to_pickled(make_scene(TRAIN), mods[MODULES[0]])
+    last = cells[-1].objects[-1]
+    last.xyz, last.rgb = np.zeros((0, 3)), np.zeros((0, 3), np.float32)
+    src = tmp_path / "src"
+    for d in ("cells", "poses"):
+        (src / d).mkdir(parents=True)
+    (src / "cells" / f"{TRAIN}.pkl").write_bytes(pickle.dumps(cells))
+    (src / "poses" / f"{TRAIN}.pkl").write_bytes(pickle.dumps(poses))
+    with pytest.raises(store.DataError, match=r"cells/.*: cell 0000_00001 object 6: field "
+                                              r"'obj_xyz': empty object"):
+        k3.import_kitti360pose(src, tmp_path / "out")
+    report = k3.import_kitti360pose(src, tmp_path / "out", skip_invalid=True)
+    assert (report.totals()["dropped_cells"], report.totals()["dropped_poses"]) == (1, 1)
 
 
 def test_skip_invalid_drops_and_counts(tmp_path, mods):

@@ -8,15 +8,15 @@ Source layout (reference A.1), read as it is::
 
 Pickles are read with ``unpickle.load`` (an allow-list; nothing from a file is executed), then
 every record is mapped to the scene model (``data.scene``) with conversion-level checks (attribute
-present, type, shape), then ``store.validate`` runs the array-level checks, and ``store.write_dataset``
-writes the result atomically, one scene at a time. An error names the file, the record (cell id /
+present, type, shape), then ``store.validate`` runs the array-level checks, and
+``store.write_dataset`` writes the result atomically, one scene at a time. An error names the file, the record (cell id /
 pose index in the pickle) and the field; with ``skip_invalid`` bad records are dropped and counted
 instead (poses whose best cell was dropped go too, counted as poses).
 
 Leniency, where the released data may differ from the newest preparation code: extra attributes are
 ignored; a missing or ``None`` ``described_by`` becomes ``"unknown"``; matched hints without
-``best_offset_center`` / ``best_offset_closest`` (older ``DescriptionBestCell.from_matched``) get the
-pose-cell offsets, which is what that older code trained on, and are counted as
+``best_offset_center`` / ``best_offset_closest`` (older ``DescriptionBestCell.from_matched``) get
+the pose-cell offsets, which is what that older code trained on, and are counted as
 ``filled_best_offsets``. Everything the models read is strict.
 """
 
@@ -127,7 +127,16 @@ def _array(v, shape: tuple[Optional[int], ...], field: str, dtype=np.float64) ->
 
 
 def _shape_str(shape) -> str:
-    return "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+    dims = ", ".join("N" if s is None else str(s) for s in shape)
+    return f"({dims},)" if len(shape) == 1 else f"({dims})"
+
+
+def _fits(text: str, store_field: str, field: str) -> str:
+    """Refuse strings the store's fixed-width text field would silently truncate."""
+    width = int(store.SCENE_FIELDS[store_field][0].removeprefix("<U"))
+    if len(text) > width:
+        raise _FieldError(field, f"{text[:40]!r}... is longer than {width} characters")
+    return text
 
 
 def _instance(v, classes: tuple[type, ...], field: str):
@@ -160,7 +169,7 @@ def convert_object(o, prefix: str) -> sm.Object3D:
 def convert_cell(c, scene_short: str) -> sm.Cell:
     """An unpickled Cell -> scene-model Cell; raises _FieldError."""
     _instance(c, (unpickle.Cell,), "record")
-    cid = _str(_get(c, "id"), "id")
+    cid = _fits(_str(_get(c, "id"), "id"), "cell_id", "id")
     scene_name = _str(_get(c, "scene_name"), "scene_name")
     if sm.short_scene_name(scene_name) != scene_short:
         raise _FieldError("scene_name", f"{scene_name!r} does not match the file's scene "
@@ -181,7 +190,8 @@ def convert_hint(d, prefix: str) -> tuple[sm.Hint, bool]:
 
     matched = _bool(_get(d, "is_matched", prefix), prefix + "is_matched")
     h = sm.Hint(
-        object_instance_id=_int(_get(d, "object_instance_id", prefix), prefix + "object_instance_id"),
+        object_instance_id=_int(_get(d, "object_instance_id", prefix),
+                                prefix + "object_instance_id"),
         object_label=_str(_get(d, "object_label", prefix), prefix + "object_label"),
         object_color_rgb=vec("object_color_rgb", 3),
         object_color_text=_str(_get(d, "object_color_text", prefix), prefix + "object_color_text"),
@@ -215,7 +225,8 @@ def convert_pose(p, scene_short: str) -> tuple[sm.Pose, int]:
     hints = [convert_hint(d, f"descriptions[{k}].")
              for k, d in enumerate(_list(_get(p, "descriptions"), "descriptions"))]
     described_by = getattr(p, "described_by", None)
-    described_by = "unknown" if described_by is None else _str(described_by, "described_by")
+    described_by = ("unknown" if described_by is None else
+                    _fits(_str(described_by, "described_by"), "pose_described_by", "described_by"))
     pose = sm.Pose(pose=_array(_get(p, "pose"), (3,), "pose"),
                    pose_w=_array(_get(p, "pose_w"), (3,), "pose_w"),
                    cell_id=_str(_get(p, "cell_id"), "cell_id"), scene_name=scene_short,

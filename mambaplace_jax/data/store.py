@@ -179,10 +179,10 @@ def find_problems(a: dict[str, np.ndarray]) -> list[Problem]:
     rgb_bad = ~(np.isfinite(rgb).all(axis=1) & (rgb >= 0).all(axis=1) & (rgb <= 1).all(axis=1))
 
     def per_object(bad_points: np.ndarray) -> np.ndarray:
-        if not len(bad_points):
-            return np.zeros(n_obj, bool)
-        counts = np.add.reduceat(bad_points.astype(np.int64), pstart[:-1]) if n_obj else []
-        return (np.asarray(counts) > 0) & (n_points > 0)
+        # Prefix sums, not np.add.reduceat: reduceat misreads empty objects (and raises for an
+        # empty last one), which must reach the "empty object" check below instead.
+        csum = np.concatenate([[0], np.cumsum(bad_points, dtype=np.int64)])
+        return (csum[pstart[1:]] - csum[pstart[:-1]]) > 0
 
     checks_obj = [
         ("obj_xyz", per_object(xyz_bad), "non-finite coordinates"),

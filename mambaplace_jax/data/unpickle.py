@@ -10,7 +10,8 @@
   ``__dict__``);
 - the numpy reconstruction globals of numpy 1.x (``numpy.core...``) and 2.x (``numpy._core...``):
   ``multiarray._reconstruct`` (protocols 0-4), ``numeric._frombuffer`` (protocol 5),
-  ``multiarray.scalar``, ``numpy.ndarray``, ``numpy.dtype``;
+  ``multiarray.scalar``, ``numpy.dtype``, and ``numpy.ndarray`` as a non-callable marker that
+  only ``_reconstruct`` accepts;
 - what the standard pickler itself emits for protocols 0-2: ``codecs.encode`` (bytes as latin-1
   text; checked to be exactly that), ``copyreg._reconstructor`` (objects under protocols 0/1;
   accepted only for a stand-in class on base ``object``), ``builtins.object`` and the inert
@@ -58,7 +59,8 @@ class Cell(_Record):
 
 
 class Pose(_Record):
-    """Stand-in for ``imports.Pose`` (pose, pose_w, cell_id, scene_name, descriptions, described_by)."""
+    """Stand-in for ``imports.Pose`` (pose, pose_w, cell_id, scene_name, descriptions,
+    described_by)."""
 
 
 class DescriptionBestCell(_Record):
@@ -84,10 +86,20 @@ class UnsafePickleError(DataError):
                   "numpy/pickle reconstruction function (nothing from the file was executed)")
 
 
+class _NdarrayMarker:
+    """What ``numpy.ndarray`` resolves to: only an argument of ``_reconstruct``, not callable."""
+
+    def __repr__(self) -> str:
+        return "numpy.ndarray"
+
+
+_NDARRAY = _NdarrayMarker()
+
+
 def _reconstruct(subtype, shape, dtype):
-    if subtype is not np.ndarray:
+    if subtype is not _NDARRAY:
         raise pickle.UnpicklingError(f"_reconstruct of {subtype!r}: only numpy.ndarray is allowed")
-    return _np_multiarray._reconstruct(subtype, shape, dtype)
+    return _np_multiarray._reconstruct(np.ndarray, shape, dtype)
 
 
 def _frombuffer(buf, dtype, shape, order):
@@ -117,7 +129,7 @@ def _reconstructor(cls, base, state):
 
 _NUMPY = {"_reconstruct": _reconstruct, "scalar": _scalar, "_frombuffer": _frombuffer}
 ALLOWED: dict[tuple[str, str], object] = {
-    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "ndarray"): _NDARRAY,
     ("numpy", "dtype"): np.dtype,
     **{(f"numpy.{core}.multiarray", n): _NUMPY[n] for core in ("core", "_core")
        for n in ("_reconstruct", "scalar")},
@@ -158,10 +170,9 @@ class RestrictedUnpickler(pickle.Unpickler):
         raise UnsafePickleError(self._name, f"persistent id {pid!r}")
 
 
-def loads(data: bytes, *, name: str = "<bytes>"):
-    """Unpickle ``data`` with the allow-list; errors name ``name``."""
+def _load(f, name: str):
     try:
-        return RestrictedUnpickler(io.BytesIO(data), name=name).load()
+        return RestrictedUnpickler(f, name=name).load()
     except DataError:
         raise
     except Exception as e:  # any failure of a restricted load means a bad file, never a bug here
@@ -171,8 +182,12 @@ def loads(data: bytes, *, name: str = "<bytes>"):
                         f"{type(e).__name__}: {e}") from None
 
 
+def loads(data: bytes, *, name: str = "<bytes>"):
+    """Unpickle ``data`` with the allow-list; errors name ``name``."""
+    return _load(io.BytesIO(data), name)
+
+
 def load(path: str | os.PathLike):
-    """Unpickle a file with the allow-list; errors name the file."""
+    """Unpickle a file with the allow-list (streamed, not read whole); errors name the file."""
     with open(path, "rb") as f:
-        data = f.read()
-    return loads(data, name=str(path))
+        return _load(f, str(path))
