@@ -364,6 +364,7 @@ def test_feature_cache_computes_each_sentence_once_and_reloads(ckpt, tmp_path):
     np.testing.assert_array_equal(mask[:3], ref_mask[:3])
     feats, m = cache.encode_all(SENTENCES)  # only the 2 new ones are computed
     assert cache.num_encoded == 5 and len(cache) == 5 and SENTENCES[4] in cache
+    assert (cache.num_encoder_calls, cache.num_traces) == (3, 1)  # fixed shapes: one compile
     np.testing.assert_allclose(feats, ref, atol=1e-6, rtol=1e-6)
     np.testing.assert_array_equal(m, ref_mask)
     with pytest.raises(ValueError, match="unique"):

@@ -106,6 +106,7 @@ class T5FeatureCache:
     Attributes:
       num_encoded: sentences run through T5 by this instance (cache misses).
       num_encoder_calls: jitted encoder calls made by this instance.
+      num_traces: times the encoder was traced (1: every batch has the same shape).
     """
 
     def __init__(self, cache_dir: str | os.PathLike, t5_dir: str | os.PathLike, max_length: int,
@@ -132,6 +133,7 @@ class T5FeatureCache:
         self._encode = None  # jitted encoder, built on the first cache miss
         self.num_encoded = 0
         self.num_encoder_calls = 0
+        self.num_traces = 0
         self._scan()
 
     # -- disk ------------------------------------------------------------------------------
@@ -214,6 +216,7 @@ class T5FeatureCache:
 
         @jax.jit
         def encode(state, ids, mask):
+            self.num_traces += 1  # runs only while tracing
             return nnx.merge(graphdef, state)(ids, mask).astype(out_dtype)
 
         return lambda ids, mask: encode(state, ids, mask)
@@ -313,7 +316,9 @@ class T5FeatureCache:
         unique_sentences = list(unique_sentences)
         if len(set(unique_sentences)) != len(unique_sentences):
             raise ValueError("encode_all expects unique sentences")
-        return self.features(unique_sentences)
+        out = self.features(unique_sentences)
+        self._loaded.clear()  # the result is a copy; do not hold the dataset's features twice
+        return out
 
 
 class _Retry(Exception):

@@ -335,6 +335,13 @@ _IGNORED_KEYS = (r"decoder\..*", r"lm_head\..*")
 _TIED_EMBED_KEY = "encoder.embed_tokens.weight"
 
 
+def _as_float32(x) -> np.ndarray:
+    """A numpy or torch array (bfloat16 included) as a float32 numpy array."""
+    if hasattr(x, "detach"):  # torch.Tensor, from pytorch_model.bin
+        return x.detach().float().numpy()
+    return np.asarray(x, np.float32)
+
+
 def _fill_params(model: T5Encoder, state: Mapping[str, np.ndarray], source: str) -> None:
     """Strictly copies an HF state dict into ``model``: every encoder key used, every param set.
 
@@ -346,7 +353,7 @@ def _fill_params(model: T5Encoder, state: Mapping[str, np.ndarray], source: str)
     if tied is not None:
         if "shared.weight" not in state:
             state["shared.weight"] = tied
-        elif not np.array_equal(np.asarray(tied), np.asarray(state["shared.weight"])):
+        elif not np.array_equal(_as_float32(tied), _as_float32(state["shared.weight"])):
             raise ValueError(f"{source}: {_TIED_EMBED_KEY} differs from shared.weight; "
                              "this encoder assumes they are tied")
     try:
