@@ -78,7 +78,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from typing import Any, Iterator, Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -103,16 +103,22 @@ def sample_points(data: SplitData, objects: np.ndarray, num_points: int, rng: np
     """
     objects = np.asarray(objects, np.int64)
     n = len(objects)
-    counts = data.obj_num_points[objects]
-    local = data.obj_point_start[objects][:, None] + rng.integers(
-        0, counts[:, None], size=(n, num_points))
+    counts = data.obj_num_points[objects][:, None]
+    # floor(u * count) is uniform on 0..count-1; the minimum guards against u * count rounding up
+    offset = np.minimum((rng.random((n, num_points)) * counts).astype(np.int64), counts - 1)
+    local = data.obj_point_start[objects][:, None] + offset
+    scenes = data.obj_scene[objects]
+    present = np.unique(scenes)
+    if len(present) == 1:  # np.take, not memmap.__getitem__, which is ~3x slower here
+        s = present[0]
+        return (np.take(data.scene_xyz[s], local, axis=0),
+                np.take(data.scene_rgb[s], local, axis=0))
     xyz = np.empty((n, num_points, 3), np.float32)
     rgb = np.empty((n, num_points, 3), np.float32)
-    scenes = data.obj_scene[objects]
-    for s in np.unique(scenes):
-        m = scenes == s
-        xyz[m] = data.scene_xyz[s][local[m]]
-        rgb[m] = data.scene_rgb[s][local[m]]
+    for s in present:
+        rows = np.flatnonzero(scenes == s)
+        xyz[rows] = np.take(data.scene_xyz[s], local[rows], axis=0)
+        rgb[rows] = np.take(data.scene_rgb[s], local[rows], axis=0)
     return xyz, rgb
 
 
@@ -149,9 +155,16 @@ def object_block(data: SplitData, slots: np.ndarray, num_points: int, rng: np.ra
     b, m = slots.shape
     mask = slots >= 0
     real = slots[mask]
-    xyz = np.zeros((b, m, num_points, 3), np.float32)
-    rgb = np.zeros((b, m, num_points, 3), np.float32)
-    xyz[mask], rgb[mask] = sample_points(data, real, num_points, rng)
+    # Gather straight into the (B*M) layout (padding slots borrow a real object and are zeroed
+    # after), which is cheaper than gathering compactly and scattering.
+    fill = np.where(mask, slots, real[0] if len(real) else 0).reshape(-1)
+    if len(real):
+        xyz, rgb = sample_points(data, fill, num_points, rng)
+    else:
+        xyz, rgb = (np.zeros((b * m, num_points, 3), np.float32) for _ in range(2))
+    xyz, rgb = xyz.reshape(b, m, num_points, 3), rgb.reshape(b, m, num_points, 3)
+    xyz[~mask] = 0
+    rgb[~mask] = 0
     out = {
         "xyz": xyz, "rgb": rgb, "object_mask": mask,
         "object_center": np.zeros((b, m, 3), np.float32),
@@ -184,10 +197,13 @@ def pose_in_cell(data: SplitData, poses: np.ndarray, cells: np.ndarray) -> np.nd
 
 def flip_objects(batch: dict[str, np.ndarray], flip_x: np.ndarray, flip_y: np.ndarray) -> None:
     """x <- 1 - x (rows ``flip_x``), y <- 1 - y (rows ``flip_y``) on real objects and the pose."""
+    mask = batch["object_mask"]
     for axis, rows in ((0, flip_x), (1, flip_y)):
-        sel = rows[:, None] & batch["object_mask"]
-        batch["xyz"][..., axis][sel] = 1.0 - batch["xyz"][..., axis][sel]
-        batch["object_center"][..., axis][sel] = 1.0 - batch["object_center"][..., axis][sel]
+        for r in np.flatnonzero(rows):
+            x = batch["xyz"][r, :, :, axis]  # a view: (M, P)
+            x[...] = np.where(mask[r][:, None], 1.0 - x, x)
+            c = batch["object_center"][r, :, axis]
+            c[...] = np.where(mask[r], 1.0 - c, c)
         if "pose_xy" in batch:
             batch["pose_xy"][rows, axis] = 1.0 - batch["pose_xy"][rows, axis]
 
