@@ -26,7 +26,7 @@ def make_scene(name="2013_05_28_drive_0000_sync", n_cells=2, n_poses=3, seed=0) 
         hints = []
         for k in range(sm.NUM_HINTS):
             obj = cell.objects[k]
-            cp = obj.closest_point(pose[:2])
+            cp = obj.closest_point(pose)
             matched = k % 2 == 0
             hints.append(sm.Hint(
                 object_instance_id=obj.instance_id, object_label=obj.label,

@@ -92,11 +92,6 @@ def inside_mask(xyz: np.ndarray, bbox: np.ndarray) -> np.ndarray:
     return (xyz >= bbox[:3]).all(axis=1) & (xyz <= bbox[3:]).all(axis=1)
 
 
-def closest_point(xyz: np.ndarray, anchor: np.ndarray) -> np.ndarray:
-    """The point of ``xyz`` (N, 3) nearest (3-D) to ``anchor`` (3,); first one on ties."""
-    return xyz[int(np.argmin(np.linalg.norm(xyz - anchor, axis=1)))]
-
-
 def connected_pieces(xyz: np.ndarray, eps: float, min_points: int) -> list[np.ndarray]:
     """Split points into pieces connected through occupied voxels of edge ``eps``.
 
@@ -241,7 +236,7 @@ def describe_pose_in_pose_cell(pose_w: np.ndarray, cell: sm.Cell, select_by: str
                                params: ConstructionParams) -> Optional[list[_PoseCellHint]]:
     """The num_mentioned hints of a pose chosen by ``select_by``, or None with too few candidates."""
     pose = (pose_w - cell.bbox_w[:3]) / cell.cell_size
-    cps = [closest_point(o.xyz, pose) for o in cell.objects]
+    cps = [sm.closest_point(o.xyz, pose) for o in cell.objects]
     dists = np.linalg.norm(np.array(cps) - pose, axis=1)
     cand = np.flatnonzero(dists <= params.max_dist)
     n = params.num_mentioned
@@ -281,7 +276,7 @@ def ground_to_best_cell(pose_w: np.ndarray, hints: list[_PoseCellHint], cell: sm
         cands = [o for o in cell.objects if o.instance_id == h.instance_id and o.id not in matched_ids]
         best = None
         if cands:
-            cps = np.array([closest_point(o.xyz, pose) for o in cands])
+            cps = np.array([sm.closest_point(o.xyz, pose) for o in cands])
             offs = (pose - cps)[:, :2]
             k = int(np.argmin(np.linalg.norm(offs - h.offset_closest, axis=1)))
             if np.linalg.norm(h.offset_closest - offs[k]) <= MATCH_TOLERANCE:

@@ -96,6 +96,11 @@ def color_text(rgb_mean: np.ndarray) -> str:
     return COLOR_NAMES[color_index(rgb_mean)]
 
 
+def closest_point(xyz: np.ndarray, anchor: np.ndarray) -> np.ndarray:
+    """The point of ``xyz`` (N, 3) nearest (3-D) to ``anchor`` (3,); the first one on ties."""
+    return xyz[int(np.argmin(np.linalg.norm(xyz - np.asarray(anchor), axis=1)))]
+
+
 def direction_of(offset_xy: np.ndarray) -> str:
     """Direction word for a vector from an object's closest point to the pose (x/y, normalized).
 
@@ -130,10 +135,9 @@ class Object3D:
     def color_text(self) -> str:
         return color_text(self.color_rgb())
 
-    def closest_point(self, pose_xy: np.ndarray) -> np.ndarray:
-        """The object's point nearest to the pose in x/y (2,)."""
-        d = np.linalg.norm(self.xyz[:, :2] - np.asarray(pose_xy)[None, :2], axis=1)
-        return self.xyz[int(np.argmin(d)), :2]
+    def closest_point(self, pose: np.ndarray) -> np.ndarray:
+        """x/y (2,) of the object's point nearest (3-D, as the reference) to the (3,) pose."""
+        return closest_point(self.xyz, pose)[:2]
 
 
 @dataclasses.dataclass
