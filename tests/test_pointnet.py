@@ -109,3 +109,254 @@ def test_point_conv_self_loop_quirk():
     flat_x, flat_p = x.reshape(8, 5), pos.reshape(8, 3)
     np.testing.assert_allclose(msg[0, 1, 0, -1], np.concatenate([flat_x[2], flat_p[2] - tgt[0, 1, 0]]))
     np.testing.assert_allclose(msg[0, 1, 1, 0], np.concatenate([flat_x[6], flat_p[6] - tgt[0, 1, 1]]))
+
+
+# ----------------------------------------------------------------------------- network vs torch
+
+from flax import nnx  # noqa: E402
+
+
+def _randomize_batchnorm(model, seed):
+    """Non-trivial BatchNorm affine parameters and running statistics."""
+    rng = np.random.default_rng(seed)
+    for _, bn in nnx.iter_modules(model):
+        if type(bn).__name__ == "BatchNorm1d":
+            c = bn.num_features
+            bn.weight.set_value(jnp.asarray(rng.uniform(0.5, 1.5, c), bn.weight.get_value().dtype))
+            bn.bias.set_value(jnp.asarray(rng.normal(0, 0.1, c), bn.bias.get_value().dtype))
+            bn.running_mean.set_value(jnp.asarray(rng.normal(0, 0.2, c), bn.running_mean.get_value().dtype))
+            bn.running_var.set_value(jnp.asarray(rng.uniform(0.5, 2.0, c), bn.running_var.get_value().dtype))
+
+
+_BASE = {}
+
+
+def _make_model(dtype=jnp.float32):
+    """A fresh copy of one randomly initialised model (built once: eager init costs seconds)."""
+    if "model" not in _BASE:
+        _BASE["model"] = pn.PointNet2(22, 8, rngs=nnx.Rngs(0))
+        _randomize_batchnorm(_BASE["model"], 100)
+    model = nnx.clone(_BASE["model"])
+    if dtype != jnp.float32:  # host-side cast: no per-leaf compiles
+        state = nnx.state(model)
+        nnx.update(model, jax.tree.map(lambda a: jnp.asarray(np.asarray(a).astype(dtype)), state))
+    return model
+
+
+def _objects(n_obj, p, seed, dtype=np.float32):
+    """Objects of mixed spread: tight ones (the 32-neighbour cap binds) and wide ones (the radius binds)."""
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-0.5, 0.5, (n_obj, 1, 3))
+    spread = rng.choice([0.05, 0.3, 0.6], size=(n_obj, 1, 1))
+    xyz = centres + spread * rng.uniform(-1, 1, (n_obj, p, 3))
+    rgb = rng.uniform(0, 1, (n_obj, p, 3))
+    return xyz.astype(dtype), rgb.astype(dtype)
+
+
+def _torch_modules(model, torch):
+    """torch re-statement of the reference modules, weights copied from the NNX model."""
+    dtype = torch.float64 if model.lin1.kernel.get_value().dtype == jnp.float64 else torch.float32
+
+    def t(a):
+        return torch.tensor(np.asarray(a), dtype=dtype)
+
+    def lin(src):
+        m = torch.nn.Linear(src.in_features, src.out_features).to(dtype)
+        m.weight.data = t(src.kernel.get_value()).T.contiguous()
+        m.bias.data = t(src.bias.get_value())
+        return m
+
+    def mlp(src):  # get_mlp: Sequential(Sequential(Linear, BatchNorm1d, ReLU), ...)
+        blocks = []
+        for layer in src.layers:
+            bn = torch.nn.BatchNorm1d(layer.bn.num_features).to(dtype)
+            bn.weight.data = t(layer.bn.weight.get_value())
+            bn.bias.data = t(layer.bn.bias.get_value())
+            bn.running_mean.data = t(layer.bn.running_mean.get_value())
+            bn.running_var.data = t(layer.bn.running_var.get_value())
+            blocks.append(torch.nn.Sequential(lin(layer.linear), bn, torch.nn.ReLU()))
+        return torch.nn.Sequential(*blocks)
+
+    return dict(
+        sa=[mlp(sa.point_conv.local_nn) for sa in (model.sa1, model.sa2, model.sa3)],
+        ga=mlp(model.ga.mlp),
+        lin1=lin(model.lin1),
+        lin2=lin(model.lin2),
+        cls=lin(model.class_classifier),
+        col=lin(model.color_classifier),
+    )
+
+
+def torch_reference(mods, xyz, rgb, starts, torch):
+    """One reference PointNet call on one PyG batch (a cell): PyG/torch-cluster CUDA semantics.
+
+    xyz, rgb: (O, P, 3) tensors of the group's objects; starts: (3, O) FPS starts per stage.
+    Indices are global over the concatenated points, as in PyG.
+    """
+    n_obj, p, _ = xyz.shape
+    pos, x = xyz.reshape(-1, 3), rgb.reshape(-1, 3)
+    batch = torch.arange(n_obj).repeat_interleave(p)
+
+    def sqd(a, b):
+        d = a - b
+        return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+
+    for stage, (r, local_nn) in enumerate(zip((0.2, 0.3, 0.4), mods["sa"])):
+        # gnn.fps(pos, batch, 0.5): per object, running min distance, first argmax.
+        subset = []
+        for o in range(n_obj):
+            members = (batch == o).nonzero().squeeze(1)
+            q = pos[members]
+            k = int(np.ceil(len(members) * 0.5))
+            dist = torch.full((len(members),), float("inf"), dtype=pos.dtype)
+            out = [int(starts[stage][o])]
+            for _ in range(k - 1):
+                dist = torch.minimum(dist, sqd(q, q[out[-1]]))
+                out.append(int(torch.argmax(dist)))
+            subset.append(members[out])
+        subset = torch.cat(subset)
+        pos_y, batch_y = pos[subset], batch[subset]
+        # gnn.radius(pos, pos_y, r, batch, batch_y), CUDA: first 32 in index order with d < r^2.
+        rows, cols = [], []
+        for qi in range(len(subset)):
+            cand = (batch == batch_y[qi]).nonzero().squeeze(1)
+            nb = cand[sqd(pos[cand], pos_y[qi]) < r * r][:32]
+            rows += [qi] * len(nb)
+            cols += nb.tolist()
+        edge_index = torch.tensor([cols, rows], dtype=torch.long)  # (source, target)
+        # PointNetConv: remove_self_loops, then add_self_loops(num_nodes=#targets).
+        edge_index = edge_index[:, edge_index[0] != edge_index[1]]
+        loops = torch.arange(len(subset))
+        src, tgt = torch.cat([edge_index, torch.stack([loops, loops])], dim=1)
+        msg = local_nn(torch.cat([x[src], pos[src] - pos_y[tgt]], dim=1))
+        agg = torch.full((len(subset), msg.shape[1]), float("-inf"), dtype=msg.dtype)
+        x = agg.scatter_reduce(0, tgt[:, None].expand_as(msg), msg, reduce="amax")
+        pos, batch = pos_y, batch_y
+    h = mods["ga"](torch.cat([x, pos], dim=1))
+    f0 = torch.stack([h[batch == o].max(0).values for o in range(n_obj)])
+    f1 = torch.relu(mods["lin1"](f0))
+    f2 = torch.relu(mods["lin2"](f1))
+    return dict(features0=f0, features1=f1, features2=f2, class_logits=mods["cls"](f2), color_logits=mods["col"](f2))
+
+
+def _set_train(mods, train):
+    for k, v in mods.items():
+        for m in v if isinstance(v, list) else [v]:
+            m.train(train)
+
+
+def _torch_bn_stats(mods):
+    out = []
+    for m in mods["sa"] + [mods["ga"]]:
+        for block in m:
+            out += [block[1].running_mean.detach().numpy(), block[1].running_var.detach().numpy()]
+    return out
+
+
+def _jax_bn_stats(model):
+    out = []
+    for mlp in [sa.point_conv.local_nn for sa in (model.sa1, model.sa2, model.sa3)] + [model.ga.mlp]:
+        for layer in mlp.layers:
+            out += [np.asarray(layer.bn.running_mean.get_value()), np.asarray(layer.bn.running_var.get_value())]
+    return out
+
+
+@nnx.jit(static_argnames="train")
+def _jit_forward(model, xyz, rgb, mask, starts, train):
+    return model(xyz, rgb, object_mask=mask, fps_start=starts, train=train)
+
+
+def _forward(model, xyz, rgb, mask, starts, train=False):
+    return _jit_forward(model, jnp.asarray(xyz), jnp.asarray(rgb), jnp.asarray(mask), jnp.asarray(starts), train=train)
+
+
+def _check_against_torch(dtype, train, tol, random_start):
+    torch = pytest.importorskip("torch")
+    npdt = np.float64 if dtype == jnp.float64 else np.float32
+    tdt = torch.float64 if dtype == jnp.float64 else torch.float32
+    model = _make_model(dtype)
+    mods = _torch_modules(model, torch)
+    _set_train(mods, train)
+    # Two cells: cell 0 has 4 objects, cell 1 has 3 real objects and a padding slot in the MIDDLE.
+    # (With only 2 objects a cell's train-mode BatchNorm batches get so small that torch fp32 itself
+    # drifts ~1e-3 from fp64; 3+ objects keep fp32 conditioning at ~1e-5.)
+    g, o, p = 2, 4, 64
+    xyz, rgb = _objects(g * o, p, seed=3, dtype=npdt)
+    xyz, rgb = xyz.reshape(g, o, p, 3), rgb.reshape(g, o, p, 3)
+    mask = np.array([[True, True, True, True], [True, False, True, True]])
+    xyz[1, 1], rgb[1, 1] = 7.0, -3.0  # garbage in the padding slot
+    if random_start:
+        starts = np.asarray(pn.random_fps_start(jax.random.key(5), (g, o), p))
+    else:
+        starts = np.zeros((3, g, o), np.int64)
+    got = _forward(model, xyz, rgb, mask, starts, train)
+    for c in range(g):
+        keep = np.nonzero(mask[c])[0]
+        want = torch_reference(mods, torch.tensor(xyz[c, keep], dtype=tdt), torch.tensor(rgb[c, keep], dtype=tdt),
+                               starts[:, c, keep], torch)
+        for k, v in want.items():
+            assert got[k].dtype == dtype
+            np.testing.assert_allclose(np.asarray(got[k][c, keep]), v.detach().numpy(), rtol=tol, atol=tol, err_msg=k)
+        assert not np.asarray(got["features2"][1, 1]).any()  # padded object -> zeros
+    if train:  # running statistics stepped once per cell, in order
+        for a, b in zip(_jax_bn_stats(model), _torch_bn_stats(mods)):
+            np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
+
+
+@pytest.mark.torch
+@pytest.mark.parametrize("train", [False, True], ids=["eval", "train"])
+def test_network_matches_torch_fp32(train):
+    _check_against_torch(jnp.float32, train, 1e-4, random_start=False)
+
+
+@pytest.mark.torch
+@pytest.mark.parametrize("train", [False, True], ids=["eval", "train"])
+def test_network_matches_torch_fp64(train):
+    with jax.enable_x64(True):
+        _check_against_torch(jnp.float64, train, 1e-10, random_start=True)
+
+
+@pytest.mark.parametrize("train", [False, True], ids=["eval", "train"])
+def test_padded_objects_are_inert(train):
+    """Whatever a padded slot holds, valid outputs and BatchNorm statistics are unchanged."""
+    g, o, p = 2, 4, 64
+    xyz, rgb = _objects(g * o, p, seed=7)
+    xyz, rgb = xyz.reshape(g, o, p, 3), rgb.reshape(g, o, p, 3)
+    mask = np.array([[True, True, False, True], [False, True, True, False]])
+    starts = np.asarray(pn.random_fps_start(jax.random.key(1), (g, o), p))
+    outs, stats = [], []
+    for fill in (0.0, 5.0):
+        model = _make_model()
+        x2, c2 = xyz.copy(), rgb.copy()
+        x2[~mask], c2[~mask] = fill, -fill
+        s2 = starts.copy()
+        s2[:, ~mask] = 3
+        outs.append(_forward(model, x2, c2, mask, s2, train))
+        stats.append(_jax_bn_stats(model))
+    for k in outs[0]:
+        np.testing.assert_array_equal(np.asarray(outs[0][k])[mask], np.asarray(outs[1][k])[mask], err_msg=k)
+        assert not np.asarray(outs[0][k])[~mask].any()
+    for a, b in zip(*stats):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_vectorized_over_objects_and_shapes():
+    """No Python loop over objects or cells: the traced program does not grow with their number."""
+    model = _make_model()
+
+    def n_eqns(g, o, p=32):
+        xyz = jnp.zeros((g, o, p, 3))
+        graphdef, state = nnx.split(model)
+
+        def f(state, xyz):
+            return nnx.merge(graphdef, state)(xyz, xyz, train=True)["features2"]
+
+        return len(jax.make_jaxpr(f)(state, xyz).jaxpr.eqns)
+
+    assert n_eqns(1, 2) == n_eqns(3, 7)
+    # Reference sizes (256 points per object), ungrouped (M, P, 3) input: shapes only, no compile.
+    out = nnx.eval_shape(lambda: model(jnp.zeros((5, 256, 3)), jnp.zeros((5, 256, 3))))
+    assert {k: v.shape for k, v in out.items()} == {
+        "features0": (5, 1024), "features1": (5, 512), "features2": (5, 256),
+        "class_logits": (5, 22), "color_logits": (5, 8),
+    }

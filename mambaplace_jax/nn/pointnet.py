@@ -13,10 +13,15 @@ numbering, so the PointConv here works on whole groups ``(G, O, N, ...)``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 from jax import lax
+
+from .mlp import MLP, torch_linear
 
 
 def _sq_dist(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -171,11 +176,258 @@ def masked_max(h: jax.Array, valid: jax.Array, axis: int) -> jax.Array:
     return jnp.where(jnp.isneginf(out), jnp.zeros_like(out), out)
 
 
+
+
+# ----------------------------------------------------------------------------- network
+
+
+def _per_cell_train(mlp: MLP, x: jax.Array, mask: jax.Array, cell_valid: jax.Array) -> jax.Array:
+    """Apply ``mlp`` in train mode with BatchNorm statistics per group (cell), like the reference.
+
+    The reference calls PointNet once per cell, so each BatchNorm normalizes with the statistics of
+    that cell's rows and its running statistics take one EMA step per cell, in cell order. Here the
+    MLP is vmapped over cells (per-cell batch statistics); each cell's vmapped update
+    ``u_c = (1 - m) r + m b_c`` yields ``m b_c``, and the EMA steps are then replayed in order over the
+    cells that hold any valid object: ``r <- (1 - m) r + m b_c``. This equals the sequential
+    reference up to float rounding.
+
+    Args:
+      mlp: the MLP (its BatchNorm running statistics are updated in place).
+      x: (G, R, C_in) rows per cell.
+      mask: (G, R) bool, rows that enter the statistics.
+      cell_valid: (G,) bool, cells that the reference would have run.
+
+    Returns:
+      (G, R, C_out).
+    """
+    graphdef, stats, rest = nnx.split(mlp, nnx.BatchStat, ...)
+
+    def one(stats, rest, xc, mc):
+        module = nnx.merge(graphdef, stats, rest)
+        y = module(xc, mask=mc, train=True)
+        return y, nnx.state(module, nnx.BatchStat)
+
+    # State passes through the vmap as an argument so the per-cell modules live in its trace.
+    y, updated = jax.vmap(one, in_axes=(None, None, 0, 0))(stats, rest, x, mask)
+    m = mlp.layers[0].bn.momentum  # every BatchNorm1d here has torch's default momentum 0.1
+
+    def replay(old, upd):
+        def step(r, inp):
+            u, ok = inp
+            return jnp.where(ok, (1 - m) * r + (u - (1 - m) * old), r), None
+
+        new, _ = lax.scan(step, old, (upd, cell_valid))
+        return new
+
+    nnx.update(mlp, jax.tree.map(replay, stats, updated))
+    return y
+
+
+class PointConv(nnx.Module):
+    """PyG ``PointNetConv`` (aggr = max, no ``global_nn``): ``max_j local_nn(concat(x_j, pos_j - pos_i))``."""
+
+    def __init__(self, channels: Sequence[int], *, rngs: nnx.Rngs):
+        self.local_nn = MLP(channels, final_relu=True, rngs=rngs)
+
+
+class SetAbstraction(nnx.Module):
+    """Reference ``SetAbstractionLayer``: FPS (ratio) -> radius neighbourhoods -> PointConv."""
+
+    def __init__(self, ratio: float, radius: float, channels: Sequence[int], *, rngs: nnx.Rngs):
+        self.ratio = ratio
+        self.radius = radius
+        self.point_conv = PointConv(channels, rngs=rngs)
+
+    def __call__(
+        self,
+        x: jax.Array,
+        pos: jax.Array,
+        obj_mask: jax.Array,
+        start: jax.Array,
+        *,
+        train: bool,
+    ) -> tuple[jax.Array, jax.Array]:
+        """One stage for G groups of O objects.
+
+        Args:
+          x: (G, O, N, C) point features.
+          pos: (G, O, N, 3) positions.
+          obj_mask: (G, O) bool valid objects (valid objects come first in each group).
+          start: (G, O) int FPS start indices in [0, N).
+          train: BatchNorm mode.
+
+        Returns:
+          x: (G, O, S, C_out) and pos: (G, O, S, 3), S = ceil(ratio * N).
+        """
+        g, o, n, _ = pos.shape
+        s = num_fps_samples(n, self.ratio)
+        flat_pos = pos.reshape(g * o, n, 3)
+        sel = farthest_point_sample(flat_pos, s, start=start.reshape(g * o))
+        pos_t = jnp.take_along_axis(flat_pos, sel[..., None], axis=1)  # (G*O, S, 3)
+        nbr, nbr_valid = radius_neighbors(flat_pos, pos_t, self.radius)
+        k = nbr.shape[-1]
+        pos_t = pos_t.reshape(g, o, s, 3)
+        idx, valid = point_conv_neighbors(
+            nbr.reshape(g, o, s, k), nbr_valid.reshape(g, o, s, k), n
+        )
+        msg = gather_point_conv_inputs(x, pos, pos_t, idx)  # (G, O, S, K+1, C+3)
+        rows = valid & obj_mask[:, :, None, None]
+        local_nn = self.point_conv.local_nn
+        if train:
+            h = _per_cell_train(
+                local_nn, msg.reshape(g, -1, msg.shape[-1]), rows.reshape(g, -1), obj_mask.any(1)
+            ).reshape(msg.shape[:-1] + (-1,))
+        else:
+            h = local_nn(msg)
+        return masked_max(h, valid, axis=-2), pos_t
+
+
+class GlobalAbstraction(nnx.Module):
+    """Reference ``GlobalAbstractionLayer``: ``mlp(concat(x, pos))`` then max over each object's points."""
+
+    def __init__(self, channels: Sequence[int], *, rngs: nnx.Rngs):
+        self.mlp = MLP(channels, final_relu=True, rngs=rngs)
+
+    def __call__(self, x: jax.Array, pos: jax.Array, obj_mask: jax.Array, *, train: bool) -> jax.Array:
+        """(G, O, S, C), (G, O, S, 3), (G, O) -> (G, O, C_out)."""
+        h = jnp.concatenate([x, pos], axis=-1)
+        if train:
+            g, o, s, c = h.shape
+            rows = jnp.broadcast_to(obj_mask[:, :, None], (g, o, s))
+            h = _per_cell_train(self.mlp, h.reshape(g, -1, c), rows.reshape(g, -1), obj_mask.any(1))
+            h = h.reshape(g, o, s, -1)
+        else:
+            h = self.mlp(h)
+        return jnp.max(h, axis=-2)
+
+
+def random_fps_start(key: jax.Array, object_shape: tuple[int, ...], num_points: int, ratio: float = 0.5):
+    """FPS start indices for the three SA stages, as the reference's ``random_start=True`` draws them.
+
+    Args:
+      key: PRNG key.
+      object_shape: leading shape of the objects, e.g. (G, O) or (M,).
+      num_points: P, points per object at the input.
+
+    Returns:
+      (3, *object_shape) int32; row l is uniform in [0, N_l) with N_0 = P, N_{l+1} = ceil(ratio N_l).
+    """
+    sizes = [num_points]
+    for _ in range(2):
+        sizes.append(num_fps_samples(sizes[-1], ratio))
+    keys = jax.random.split(key, 3)
+    return jnp.stack(
+        [jax.random.randint(k, object_shape, 0, n, dtype=jnp.int32) for k, n in zip(keys, sizes)]
+    )
+
+
+class PointNet2(nnx.Module):
+    """The reference PointNet++ object classifier (``models/pointcloud/pointnet2.py``).
+
+    sa1 (FPS 0.5, r 0.2, [6, 32, 64]) -> sa2 (0.5, 0.3, [67, 128, 128]) -> sa3 (0.5, 0.4,
+    [131, 256, 256]) -> ga ([259, 512, 1024], global max) -> lin1 + ReLU -> lin2 + ReLU ->
+    class / colour classifiers. Every MLP block is Linear -> BatchNorm1d -> ReLU.
+
+    Torch names map one to one: ``sa{1,2,3}.point_conv.local_nn.<i>.{0,1}.*`` ->
+    ``sa*.point_conv.local_nn.layers[i].{linear,bn}``, ``ga.mlp.<i>.{0,1}.*`` likewise,
+    ``lin1``, ``lin2``, ``class_classifier``, ``color_classifier`` (nnx.Linear).
+
+    Batching: inputs are ``(M, P, 3)`` — one group, the reference's single PyG batch of objects — or
+    ``(G, O, P, 3)`` — G cells of O objects, each cell one reference call. Groups matter for two
+    things: the PointConv self-loop quirk (see ``point_conv_neighbors``) numbers points across the
+    objects of a group, and in train mode BatchNorm statistics are taken per group with running
+    statistics stepped once per group in order (see ``_per_cell_train``). Padded objects
+    (``object_mask`` False; they must hold finite values) affect neither valid outputs nor
+    statistics; valid objects are moved to the front of their group first, so holes in the mask are
+    fine. Outputs of padded objects are zero.
+    """
+
+    def __init__(self, num_classes: int = 22, num_colors: int = 8, *, rngs: nnx.Rngs):
+        self.sa1 = SetAbstraction(0.5, 0.2, [3 + 3, 32, 64], rngs=rngs)
+        self.sa2 = SetAbstraction(0.5, 0.3, [64 + 3, 128, 128], rngs=rngs)
+        self.sa3 = SetAbstraction(0.5, 0.4, [128 + 3, 256, 256], rngs=rngs)
+        self.ga = GlobalAbstraction([256 + 3, 512, 1024], rngs=rngs)
+        self.lin1 = torch_linear(1024, 512, rngs=rngs)
+        self.lin2 = torch_linear(512, 256, rngs=rngs)
+        self.class_classifier = torch_linear(256, num_classes, rngs=rngs)
+        self.color_classifier = torch_linear(256, num_colors, rngs=rngs)
+
+    def __call__(
+        self,
+        xyz: jax.Array,
+        rgb: jax.Array,
+        *,
+        object_mask: jax.Array | None = None,
+        fps_start: jax.Array | None = None,
+        train: bool = False,
+        rng: jax.Array | None = None,
+    ) -> dict[str, jax.Array]:
+        """Encode objects.
+
+        Args:
+          xyz: (M, P, 3) or (G, O, P, 3) positions (cell-normalized in the reference).
+          rgb: same shape, colours (the point features ``x``).
+          object_mask: (M,) or (G, O) bool, True for real objects; None = all real.
+          fps_start: (3, M) or (3, G, O) int FPS start per stage (``random_fps_start`` gives the
+            reference's random starts); None = start at point 0 in every stage.
+          train: BatchNorm uses per-group batch statistics and updates its running statistics.
+          rng: unused (no dropout); accepted for the common call signature.
+
+        Returns:
+          dict of (..., F) arrays over the object axes: ``features0`` (1024, global max pool),
+          ``features1`` (512), ``features2`` (256), ``class_logits`` (num_classes),
+          ``color_logits`` (num_colors).
+        """
+        del rng
+        grouped = xyz.ndim == 4
+        if not grouped:
+            xyz, rgb = xyz[None], rgb[None]
+        g, o, p, _ = xyz.shape
+        mask = jnp.ones((g, o), bool) if object_mask is None else object_mask.reshape(g, o)
+        if fps_start is None:
+            starts = jnp.zeros((3, g, o), jnp.int32)
+        else:
+            starts = jnp.asarray(fps_start, jnp.int32).reshape(3, g, o)
+
+        # Valid objects first (stable), so group-global point numbering is the reference's.
+        order = jnp.argsort(~mask, axis=1, stable=True)
+        take = lambda a: jnp.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
+        xyz, rgb, mask = take(xyz), take(rgb), take(mask)
+        starts = jax.vmap(take)(starts)
+
+        x, pos = rgb, xyz
+        for sa, start in zip((self.sa1, self.sa2, self.sa3), starts):
+            x, pos = sa(x, pos, mask, start, train=train)
+        f0 = self.ga(x, pos, mask, train=train)
+        f1 = jax.nn.relu(self.lin1(f0))
+        f2 = jax.nn.relu(self.lin2(f1))
+        out = {
+            "features0": f0,
+            "features1": f1,
+            "features2": f2,
+            "class_logits": self.class_classifier(f2),
+            "color_logits": self.color_classifier(f2),
+        }
+        inv = jnp.argsort(order, axis=1)
+        valid = mask[..., None]
+        out = {
+            k: jnp.take_along_axis(jnp.where(valid, v, 0), inv[..., None], axis=1) for k, v in out.items()
+        }
+        if not grouped:
+            out = {k: v[0] for k, v in out.items()}
+        return out
+
+
 __all__ = [
+    "GlobalAbstraction",
+    "PointConv",
+    "PointNet2",
+    "SetAbstraction",
     "farthest_point_sample",
     "gather_point_conv_inputs",
     "masked_max",
     "num_fps_samples",
     "point_conv_neighbors",
     "radius_neighbors",
+    "random_fps_start",
 ]
