@@ -1,0 +1,93 @@
+"""Object (instance) encoder, reference B.1 (``models/object_encoder.py``, identical in T2L and MP).
+
+Per object up to four D-dim vectors, each L2-normalized, concatenated in the reference order
+class | color | position | num (only the configured ``object_features``), then merged::
+
+    class     PointNet++ features2 (256)        -> mlp_pointnet  get_mlp([256, D])
+    color     mean rgb of the object (3)        -> color_encoder get_mlp([3, 64, D])
+    position  object centre (3)                 -> pos_encoder   get_mlp([3, 64, D])
+    num       (raw point count - mean) / std    -> num_encoder   get_mlp([1, 64, D])
+    merge     concat (kD)                       -> mlp_merge     get_mlp([kD, D])  (k > 1 only)
+
+As in the reference, PointNet sees zero colours when "color" is not a feature, and all four
+branches and the merge are always built (so reference checkpoints load strictly). The unused
+``class_embedding`` / ``color_embedding`` of the reference are not built (listed as ignored in
+``torch_names``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from mambaplace_jax.nn.mlp import MLP
+from mambaplace_jax.nn.pointnet import PointNet2, random_fps_start
+
+from .common import l2_normalize
+from .config import OBJECT_FEATURES, ModelConfig
+
+POINTNET_DIM = 256  # PointNet2 features2
+
+
+class ObjectEncoder(nnx.Module):
+    """Attribute names are the torch names: ``pointnet``, ``mlp_pointnet``, ``color_encoder``,
+    ``pos_encoder``, ``num_encoder``, ``mlp_merge``."""
+
+    def __init__(self, cfg: ModelConfig, embed_dim: int, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.features = tuple(f for f in OBJECT_FEATURES if f in cfg.object_features)
+        d = embed_dim
+        self.pointnet = PointNet2(cfg.num_classes, cfg.num_colors, rngs=rngs)
+        self.mlp_pointnet = MLP([POINTNET_DIM, d], final_relu=True, rngs=rngs)
+        self.color_encoder = MLP([3, 64, d], final_relu=True, rngs=rngs)
+        self.pos_encoder = MLP([3, 64, d], final_relu=True, rngs=rngs)
+        self.num_encoder = MLP([1, 64, d], final_relu=True, rngs=rngs)
+        self.mlp_merge = MLP([len(self.features) * d, d], final_relu=True, rngs=rngs)
+
+    def __call__(
+        self,
+        batch: dict,
+        *,
+        object_mask: jax.Array,
+        train: bool = False,
+        rng: jax.Array | None = None,
+    ) -> jax.Array:
+        """Encode every object slot.
+
+        Args:
+          batch: ``xyz``, ``rgb`` (B, M, P, 3); ``object_color``, ``object_center`` (B, M, 3);
+            ``object_num_points`` (B, M) raw counts.
+          object_mask: (B, M) bool, the slots that count as objects: PointNet runs on them (the
+            others get zero PointNet features) and, in train mode, only they enter the BatchNorm
+            statistics. Outputs of the other slots are finite but meaningless.
+          train: BatchNorm batch statistics (PointNet: per cell, as the reference).
+          rng: when given and ``fps_random_start``, the PointNet FPS start points are drawn from
+            it (the reference's ``random_start=True``); otherwise FPS starts at point 0.
+
+        Returns:
+          (B, M, D), not normalized (the reference's ``embeddings``).
+        """
+        cfg = self.cfg
+        feats = []
+        if "class" in self.features:
+            xyz = batch["xyz"]
+            rgb = batch["rgb"] if "color" in self.features else jnp.zeros_like(batch["rgb"])
+            start = None
+            if rng is not None and cfg.fps_random_start:
+                start = random_fps_start(rng, xyz.shape[:2], xyz.shape[2])
+            f2 = self.pointnet(xyz, rgb, object_mask=object_mask, fps_start=start,
+                               train=train)["features2"]
+            feats.append(self.mlp_pointnet(f2, mask=object_mask, train=train))
+        if "color" in self.features:
+            feats.append(self.color_encoder(batch["object_color"], mask=object_mask, train=train))
+        if "position" in self.features:
+            feats.append(self.pos_encoder(batch["object_center"], mask=object_mask, train=train))
+        if "num" in self.features:
+            num = (batch["object_num_points"][..., None].astype(jnp.float32)
+                   - cfg.num_points_mean) / cfg.num_points_std
+            feats.append(self.num_encoder(num, mask=object_mask, train=train))
+        feats = [l2_normalize(f) for f in feats]
+        if len(feats) == 1:
+            return feats[0]
+        return self.mlp_merge(jnp.concatenate(feats, axis=-1), mask=object_mask, train=train)

@@ -1,0 +1,269 @@
+"""Models: shapes, L2 norms, mask invariance, jit, BatchNorm / dropout behaviour (no torch)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from mambaplace_jax.config import base_config
+from mambaplace_jax.convert import torch_param_table
+from mambaplace_jax.models import TORCH_RENAMES, ModelConfig, build_model, conversion_kwargs
+
+FAMILIES = ("text2loc", "mambaplace", "mambaplace_release")
+B, M, P, T, V = 4, 6, 8, 5, 20
+
+
+def make_cfg(family, quirks=False, **model_overrides):
+    c = base_config(family, "tiny")
+    c.model.reference_quirks = quirks
+    # PointNet++ is full width whatever the size; only text2loc exercises it here, to keep the
+    # compile time of the file small (its mask handling is covered there).
+    if family != "text2loc":
+        c.model.object_features = ("color", "position", "num")
+    for k, v in model_overrides.items():
+        c.model[k] = v
+    return ModelConfig.from_config(c.model, vocab_size=V)
+
+
+def make_batch(seed=0, m=M):
+    """A batch of the documented format: sample 3 is padding (valid False)."""
+    r = np.random.default_rng(seed)
+    om = np.ones((B, m), bool)
+    om[0, 4:] = False
+    om[1, 2:] = False
+    hm = np.ones((B, 6, T), bool)
+    hm[:, :, 3:] = False
+    hm[0, 2, 2:] = False
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    return dict(
+        hint_ids=jnp.asarray(r.integers(2, V, (B, 6, T)), jnp.int32),
+        hint_mask=jnp.asarray(hm),
+        hint_sentence_ids=jnp.asarray(r.integers(0, 100, (B, 6)), jnp.int32),
+        xyz=f32(r.uniform(0, 1, (B, m, P, 3))),
+        rgb=f32(r.uniform(0, 1, (B, m, P, 3))),
+        object_mask=jnp.asarray(om),
+        object_center=f32(r.uniform(0, 1, (B, m, 3))),
+        object_color=f32(r.uniform(0, 1, (B, m, 3))),
+        object_num_points=f32(r.integers(10, 4000, (B, m))),
+        object_label=jnp.asarray(r.integers(0, 22, (B, m)), jnp.int32),
+        object_color_label=jnp.asarray(r.integers(0, 8, (B, m)), jnp.int32),
+        valid=jnp.asarray([True, True, True, False]),
+        pose_xy=f32(r.uniform(0, 1, (B, 2))),
+    )
+
+
+def perturb_padding(batch, seed=1):
+    """New values in every padded object slot, padded token and the padded sample."""
+    r = np.random.default_rng(seed)
+    out = dict(batch)
+    om = np.asarray(batch["object_mask"]) & np.asarray(batch["valid"])[:, None]
+    hm = np.asarray(batch["hint_mask"]) & np.asarray(batch["valid"])[:, None, None]
+    for k in ("xyz", "rgb", "object_center", "object_color", "object_num_points"):
+        a = np.asarray(batch[k]).copy()
+        noise = r.uniform(2.0, 9.0, a.shape).astype(a.dtype)
+        sel = om.reshape(om.shape + (1,) * (a.ndim - 2))
+        out[k] = jnp.asarray(np.where(sel, a, noise))
+    ids = np.asarray(batch["hint_ids"])
+    out["hint_ids"] = jnp.asarray(np.where(hm, ids, r.integers(0, V, ids.shape)), jnp.int32)
+    return out
+
+
+_MODELS = {}
+
+
+def get_model(family, stage, quirks=False):
+    key = (family, stage, quirks)
+    if key not in _MODELS:
+        _MODELS[key] = build_model(make_cfg(family, quirks), stage, rngs=nnx.Rngs(0))
+    return _MODELS[key]
+
+
+def jitted(model, stage):
+    """(eval_fn(state, batch), train_fn(state, batch, rng) -> (out, new_state)) via split/merge."""
+    graphdef, state = nnx.split(model)
+
+    def run(m, batch, train, rng):
+        return m(batch, train=train, rng=rng) if stage == "fine" else m(batch, train=train, rng=rng)
+
+    @jax.jit
+    def eval_fn(state, batch):
+        return run(nnx.merge(graphdef, state), batch, False, None)
+
+    @jax.jit
+    def train_fn(state, batch, rng):
+        m = nnx.merge(graphdef, state)
+        out = run(m, batch, True, rng)
+        return out, nnx.state(m)
+
+    return state, eval_fn, train_fn
+
+
+def _valid(x):
+    return jax.tree.map(lambda a: np.asarray(a)[:3], x)
+
+
+@pytest.mark.parametrize("stage", ["coarse", "fine"])
+@pytest.mark.parametrize("family", FAMILIES)
+def test_forward_masks_jit_train(family, stage):
+    model = get_model(family, stage)
+    state, eval_fn, train_fn = jitted(model, stage)
+    batch = make_batch()
+    out = eval_fn(state, batch)
+    if stage == "coarse":
+        text, cells = out
+        d = model.cfg.coarse_embed_dim
+        assert text.shape == (B, d) and cells.shape == (B, d)
+        np.testing.assert_allclose(np.linalg.norm(text, axis=-1), 1.0, atol=1e-5)
+        np.testing.assert_allclose(np.linalg.norm(cells, axis=-1)[:3], 1.0, atol=1e-5)
+    else:
+        assert out.shape == (B, 2)
+    assert all(np.isfinite(np.asarray(a)).all() for a in jax.tree.leaves(out))
+    # jit matches eager
+    eager = model(batch)
+    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(out)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+    # Mask invariance (eval): padded objects / tokens / samples do not change real outputs.
+    other = perturb_padding(batch)
+    for a, b in zip(jax.tree.leaves(_valid(out)), jax.tree.leaves(_valid(eval_fn(state, other)))):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+
+    # Train mode: BatchNorm statistics move, same rng -> same result, padding still invisible
+    # (dropout keys are the same for both batches, so only padding values differ).
+    rng = jax.random.key(7)
+    out1, new1 = train_fn(state, batch, rng)
+    out2, new2 = train_fn(state, batch, rng)
+    out3, new3 = train_fn(state, other, rng)
+    for a, b in zip(jax.tree.leaves(out1), jax.tree.leaves(out2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree.leaves(_valid(out1)), jax.tree.leaves(_valid(out3))):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-5)
+    old_stats = nnx.state(model, nnx.BatchStat)
+    s1 = new1.filter(nnx.BatchStat)
+    s3 = new3.filter(nnx.BatchStat)
+    assert any(not np.allclose(a, b) for a, b in zip(jax.tree.leaves(old_stats), jax.tree.leaves(s1)))
+    for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s3)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    # dropout is live in train mode: another key gives another output
+    out4, _ = train_fn(state, batch, jax.random.key(8))
+    assert not np.allclose(np.asarray(jax.tree.leaves(out1)[0]), np.asarray(jax.tree.leaves(out4)[0]))
+
+
+def test_train_requires_rng_when_dropout():
+    model = get_model("text2loc", "fine")
+    with pytest.raises(ValueError, match="rng"):
+        model(make_batch(), train=True)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_reference_quirks_forward(family):
+    """Quirks: zero-padded 28 slots and unmasked pooling; padded tokens now matter."""
+    model = get_model(family, "coarse", quirks=True)
+    graphdef, state = nnx.split(model)
+    text_fn = jax.jit(lambda s, b: nnx.merge(graphdef, s).encode_text(b))
+    cell_fn = jax.jit(lambda s, b: nnx.merge(graphdef, s).encode_cells(b))
+    batch = make_batch()
+    cells = cell_fn(state, batch)
+    assert cells.shape == (B, model.cfg.coarse_embed_dim)
+    np.testing.assert_allclose(np.linalg.norm(cells, axis=-1)[:3], 1.0, atol=1e-5)
+    # cells: padded object slots are zeroed, so their values still do not matter ...
+    np.testing.assert_allclose(_valid(cells), _valid(cell_fn(state, perturb_padding(batch))), atol=1e-6)
+    # ... but the number of zero slots does (the reference pools over 28 slots, zeros included)
+    fewer = dict(batch, object_mask=batch["object_mask"].at[2, 5].set(False))
+    assert not np.allclose(cell_fn(state, fewer)[2], cells[2])
+    # text: pad tokens take part in attention and the max
+    text = text_fn(state, batch)
+    assert not np.allclose(_valid(text), _valid(text_fn(state, perturb_padding(batch))))
+
+
+def test_release_fine_quirk_scans_across_batch():
+    """With quirks the release's hint Mamba runs over the batch axis: sample b sees samples < b."""
+    model = get_model("mambaplace_release", "fine", quirks=True)
+    graphdef, state = nnx.split(model)
+    fn = jax.jit(lambda s, b: nnx.merge(graphdef, s)(b))
+    batch = make_batch()
+    batch["valid"] = jnp.ones((B,), bool)
+    base = np.asarray(fn(state, batch))
+    ids = batch["hint_ids"].at[1].set((batch["hint_ids"][1] + 1) % V)
+    changed = np.asarray(fn(state, dict(batch, hint_ids=ids)))
+    np.testing.assert_allclose(changed[0], base[0], atol=1e-6)  # causal: earlier sample untouched
+    assert not np.allclose(changed[2:], base[2:])  # later samples depend on sample 1
+
+
+def test_t5_backbone_features_and_width_check(tmp_path):
+    cfg = make_cfg("mambaplace", **{})
+    c = base_config("mambaplace", "tiny")
+    c.model.text.backbone = "t5"
+    c.model.object_features = ("color", "position", "num")
+    cfg = ModelConfig.from_config(c.model)
+    model = build_model(cfg, "coarse", rngs=nnx.Rngs(0))
+    assert model.language_encoder.embedding is None
+    batch = make_batch()
+    r = np.random.default_rng(3)
+    batch["hint_t5"] = jnp.asarray(r.normal(size=(B, 6, 7, cfg.text.word_dim)), jnp.float32)
+    batch["hint_t5_mask"] = jnp.asarray(np.arange(7)[None, None] < r.integers(1, 8, (B, 6, 1)))
+    text = model.encode_text(batch)
+    assert text.shape == (B, cfg.coarse_embed_dim)
+    np.testing.assert_allclose(np.linalg.norm(text, axis=-1), 1.0, atol=1e-5)
+    with pytest.raises(ValueError, match="word_dim"):
+        model.encode_text(dict(batch, hint_t5=batch["hint_t5"][..., :-1]))
+    (tmp_path / "config.json").write_text(json.dumps({"d_model": 48}))
+    c.model.text.t5_dir = str(tmp_path)
+    with pytest.raises(ValueError, match="d_model=48"):
+        ModelConfig.from_config(c.model)
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="vocab_size"):
+        ModelConfig.from_config(base_config("text2loc", "tiny").model)
+    c = base_config("text2loc", "tiny")
+    c.model.object_features = ("class", "shape")
+    with pytest.raises(ValueError, match="object_features"):
+        ModelConfig.from_config(c.model, vocab_size=V)
+    for fam in FAMILIES:
+        for size in ("tiny", "small", "paper"):
+            cfg = ModelConfig.from_config(base_config(fam, size).model, vocab_size=V)
+            assert cfg.family == fam and cfg.scan_mode is None
+
+
+def test_pointnet_stage_transfers_by_path():
+    cfg = make_cfg("text2loc")
+    pn = build_model(cfg, "pointnet", rngs=nnx.Rngs(5))
+    out = pn(jnp.ones((3, P, 3)) * 0.1, jnp.ones((3, P, 3)) * 0.5)
+    assert out["class_logits"].shape == (3, 22) and out["color_logits"].shape == (3, 8)
+    coarse = build_model(cfg, "coarse", rngs=nnx.Rngs(0))
+    nnx.update(coarse.object_encoder.pointnet, nnx.state(pn))
+    for a, b in zip(jax.tree.leaves(nnx.state(pn)), jax.tree.leaves(nnx.state(coarse.object_encoder.pointnet))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _torch_keys(model, family, stage):
+    """Torch keys of our model, mapped back through the inverse of the rename table."""
+    keys = set(torch_param_table(model))
+    for pat, rep in TORCH_RENAMES[family][stage]:
+        src = pat.lstrip("^").replace("\\.", ".")
+        keys = {(src + k[len(rep):]) if k.startswith(rep) else k for k in keys}
+    return keys
+
+
+def test_torch_names_follow_the_originals():
+    t2l = _torch_keys(get_model("text2loc", "coarse"), "text2loc", "coarse")
+    for k in ("obj_inter_module.1.self_attn.in_proj_weight", "obj_inter_module.0.norm2.bias",
+              "language_encoder.intra_module.0.linear1.weight", "language_encoder.inter_mlp.0.1.running_var",
+              "language_encoder.inter_module.0.self_attn.out_proj.weight",
+              "object_encoder.mlp_merge.0.0.weight", "object_encoder.num_encoder.1.1.num_batches_tracked",
+              "object_encoder.pointnet.sa1.point_conv.local_nn.0.0.weight", "object_encoder.pointnet.lin2.bias"):
+        assert k in t2l, k
+    rel = _torch_keys(get_model("mambaplace_release", "coarse"), "mambaplace_release", "coarse")
+    for k in ("layers.mixer.A_log", "layers.mixer.conv1d.weight", "layers.norm.weight",
+              "language_encoder.mamba_layer_inter.dt_bias", "language_encoder.mamba_layer_inter.norm.weight"):
+        assert k in rel, k
+    fine = set(torch_param_table(get_model("mambaplace_release", "fine")))
+    for k in ("mlp_offsets.0.weight", "mlp_offsets.2.bias", "cross_hints.1.multihead_attn.in_proj_bias",
+              "cross_objects.0.norm3.weight", "layers.mixer.x_proj.weight"):
+        assert k in fine, k
+    kw = conversion_kwargs(make_cfg("text2loc"), "fine")
+    assert kw["allow_missing"] == (r"language_encoder\.embedding\.weight",)
