@@ -100,15 +100,21 @@ def test_point_conv_self_loop_quirk():
     counts = valid.sum(-1)
     assert counts.tolist() == [[[2, 1], [2, 3]]]
 
-    # Messages: concat(x_j, pos_j - pos_i), gathered with the group-global indices.
+    # First Linear of the messages: concat(x_j, pos_j - pos_i) @ W + b, group-global indices.
     rng = np.random.default_rng(2)
-    x = rng.normal(size=(1, 2, 4, 5)).astype(np.float32)
-    pos = rng.normal(size=(1, 2, 4, 3)).astype(np.float32)
+    x = rng.normal(size=(1, 2, 4, 5))
+    pos = rng.normal(size=(1, 2, 4, 3))
+    w, b = rng.normal(size=(8, 6)), rng.normal(size=6)
     tgt = pos[:, :, :2]
-    msg = np.asarray(pn.gather_point_conv_inputs(jnp.asarray(x), jnp.asarray(pos), jnp.asarray(tgt), jnp.asarray(idx)))
+    with jax.enable_x64(True):
+        got = np.asarray(pn.point_conv_first_linear(*map(jnp.asarray, (x, pos, tgt, idx, w, b))))
     flat_x, flat_p = x.reshape(8, 5), pos.reshape(8, 3)
-    np.testing.assert_allclose(msg[0, 1, 0, -1], np.concatenate([flat_x[2], flat_p[2] - tgt[0, 1, 0]]))
-    np.testing.assert_allclose(msg[0, 1, 1, 0], np.concatenate([flat_x[6], flat_p[6] - tgt[0, 1, 1]]))
+    for o in range(2):
+        for s in range(2):
+            for k in range(idx.shape[-1]):
+                j = idx[0, o, s, k]
+                want = np.concatenate([flat_x[j], flat_p[j] - tgt[0, o, s]]) @ w + b
+                np.testing.assert_allclose(got[0, o, s, k], want, rtol=1e-12, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- network vs torch
@@ -360,3 +366,26 @@ def test_vectorized_over_objects_and_shapes():
         "features0": (5, 1024), "features1": (5, 512), "features2": (5, 256),
         "class_logits": (5, 22), "color_logits": (5, 8),
     }
+
+
+@pytest.mark.slow
+def test_train_step_gradients_finite():
+    """Gradients flow through train mode (index ops are integer-only) and BatchNorm stats move."""
+    model = _make_model()
+    xyz, rgb = _objects(6, 32, seed=9)
+    xyz, rgb = xyz.reshape(2, 3, 32, 3), rgb.reshape(2, 3, 32, 3)
+    mask = jnp.array([[True, True, False], [True, True, True]])
+    before = _jax_bn_stats(model)
+
+    @nnx.jit
+    def grads(model):
+        def loss(model):
+            out = model(jnp.asarray(xyz), jnp.asarray(rgb), object_mask=mask, train=True)
+            return (out["class_logits"] ** 2).sum() + (out["color_logits"] ** 2).sum()
+
+        return nnx.grad(loss)(model)
+
+    g = jax.tree.leaves(grads(model))
+    assert len(g) == 40 and all(np.isfinite(np.asarray(a)).all() for a in g)
+    assert all(np.abs(np.asarray(a)).sum() > 0 for a in g)
+    assert all(not np.allclose(a, b) for a, b in zip(before, _jax_bn_stats(model)))

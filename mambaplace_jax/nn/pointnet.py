@@ -97,16 +97,14 @@ def radius_neighbors(
     n = pos_src.shape[1]
     r2 = jnp.asarray(float(r) * float(r), pos_src.dtype)
     inside = _sq_dist(pos_query[:, :, None, :], pos_src[:, None, :, :]) < r2  # (M, Q, N)
-    k = min(max_neighbors, n)
-    # Largest scores = inside points with the smallest index; top_k returns them in that order.
-    score = jnp.where(inside, n - jnp.arange(n, dtype=jnp.int32), 0)
-    top, _ = lax.top_k(score, k)
-    valid = top > 0
-    idx = jnp.where(valid, n - top, 0).astype(jnp.int32)
-    if k < max_neighbors:
-        pad = [(0, 0), (0, 0), (0, max_neighbors - k)]
-        idx, valid = jnp.pad(idx, pad), jnp.pad(valid, pad)
-    return idx, valid
+    count = jnp.cumsum(inside.astype(jnp.int32), axis=-1)  # running count, non-decreasing
+    ks = jnp.arange(1, max_neighbors + 1, dtype=jnp.int32)
+    # The k-th inside point is the first position where the running count reaches k (a binary
+    # search per row; several times faster than top_k / sorting on CPU).
+    find = jax.vmap(lambda row: jnp.searchsorted(row, ks, side="left", method="scan"))
+    idx = find(count.reshape(-1, n)).reshape(count.shape[:-1] + (max_neighbors,))
+    valid = count[..., -1:] >= ks
+    return jnp.where(valid, idx, 0).astype(jnp.int32), valid
 
 
 def point_conv_neighbors(
@@ -143,26 +141,37 @@ def point_conv_neighbors(
     return idx, valid
 
 
-def gather_point_conv_inputs(
-    x_src: jax.Array, pos_src: jax.Array, pos_tgt: jax.Array, idx: jax.Array
+def point_conv_first_linear(
+    x_src: jax.Array,
+    pos_src: jax.Array,
+    pos_tgt: jax.Array,
+    idx: jax.Array,
+    kernel: jax.Array,
+    bias: jax.Array,
 ) -> jax.Array:
-    """Messages' inputs ``concat(x_j, pos_j - pos_i)`` for every (target, neighbour slot).
+    """First Linear of ``local_nn`` on every message input ``concat(x_j, pos_j - pos_i)``.
+
+    Computed as ``(x_j W_x + pos_j W_p) - pos_i W_p + b``: the projection runs once per point
+    instead of once per edge (~16x fewer rows at K = 32), then is gathered per edge. Equal to the
+    concat form up to float rounding.
 
     Args:
       x_src: (G, O, N, C) source features.
       pos_src: (G, O, N, 3) source positions.
       pos_tgt: (G, O, S, 3) target (sampled) positions.
       idx: (G, O, S, K') group-global source indices from ``point_conv_neighbors``.
+      kernel: (C + 3, H) Linear kernel (rows: features, then the 3 relative-position inputs).
+      bias: (H,).
 
     Returns:
-      (G, O, S, K', C + 3).
+      (G, O, S, K', H).
     """
     g, o, n, c = x_src.shape
-    flat_idx = idx.reshape(g, -1)
-    take = jax.vmap(lambda a, i: jnp.take(a, i, axis=0))
-    x_j = take(x_src.reshape(g, o * n, c), flat_idx).reshape(idx.shape + (c,))
-    p_j = take(pos_src.reshape(g, o * n, 3), flat_idx).reshape(idx.shape + (3,))
-    return jnp.concatenate([x_j, p_j - pos_tgt[..., None, :]], axis=-1)
+    w_x, w_p = kernel[:c], kernel[c:]
+    src = (x_src @ w_x + pos_src @ w_p).reshape(g, o * n, -1)
+    per_edge = jax.vmap(lambda a, i: jnp.take(a, i, axis=0))(src, idx.reshape(g, -1))
+    per_edge = per_edge.reshape(idx.shape + (-1,))
+    return per_edge - (pos_tgt @ w_p)[..., None, :] + bias
 
 
 def masked_max(h: jax.Array, valid: jax.Array, axis: int) -> jax.Array:
@@ -176,23 +185,32 @@ def masked_max(h: jax.Array, valid: jax.Array, axis: int) -> jax.Array:
     return jnp.where(jnp.isneginf(out), jnp.zeros_like(out), out)
 
 
-
-
 # ----------------------------------------------------------------------------- network
 
 
-def _per_cell_train(mlp: MLP, x: jax.Array, mask: jax.Array, cell_valid: jax.Array) -> jax.Array:
-    """Apply ``mlp`` in train mode with BatchNorm statistics per group (cell), like the reference.
+def _mlp_rest(mlp: MLP, h: jax.Array, mask: jax.Array | None, train: bool) -> jax.Array:
+    """``mlp`` after its first Linear: BatchNorm -> ReLU of block 0, then the remaining blocks."""
+    first = mlp.layers[0]
+    h = first.bn(h, mask=mask, train=train)
+    h = jax.nn.relu(h) if first.relu else h
+    for layer in mlp.layers[1:]:
+        h = layer(h, mask=mask, train=train)
+    return h
+
+
+def _per_cell_train(mlp: MLP, apply, x: jax.Array, mask: jax.Array, cell_valid: jax.Array) -> jax.Array:
+    """Run ``apply(mlp, x, mask)`` in train mode with BatchNorm statistics per group (cell).
 
     The reference calls PointNet once per cell, so each BatchNorm normalizes with the statistics of
-    that cell's rows and its running statistics take one EMA step per cell, in cell order. Here the
-    MLP is vmapped over cells (per-cell batch statistics); each cell's vmapped update
-    ``u_c = (1 - m) r + m b_c`` yields ``m b_c``, and the EMA steps are then replayed in order over the
-    cells that hold any valid object: ``r <- (1 - m) r + m b_c``. This equals the sequential
+    that cell's rows and its running statistics take one EMA step per cell, in cell order. Here
+    ``apply`` is vmapped over cells (per-cell batch statistics); each cell's vmapped update
+    ``u_c = (1 - m) r + m b_c`` yields ``m b_c``, and the EMA steps are then replayed in order over
+    the cells that hold any valid object: ``r <- (1 - m) r + m b_c``. This equals the sequential
     reference up to float rounding.
 
     Args:
       mlp: the MLP (its BatchNorm running statistics are updated in place).
+      apply: ``(mlp, x (R, C_in), mask (R,)) -> (R, C_out)``, calling its BatchNorms with train=True.
       x: (G, R, C_in) rows per cell.
       mask: (G, R) bool, rows that enter the statistics.
       cell_valid: (G,) bool, cells that the reference would have run.
@@ -204,7 +222,7 @@ def _per_cell_train(mlp: MLP, x: jax.Array, mask: jax.Array, cell_valid: jax.Arr
 
     def one(stats, rest, xc, mc):
         module = nnx.merge(graphdef, stats, rest)
-        y = module(xc, mask=mc, train=True)
+        y = apply(module, xc, mc)
         return y, nnx.state(module, nnx.BatchStat)
 
     # State passes through the vmap as an argument so the per-cell modules live in its trace.
@@ -270,15 +288,17 @@ class SetAbstraction(nnx.Module):
         idx, valid = point_conv_neighbors(
             nbr.reshape(g, o, s, k), nbr_valid.reshape(g, o, s, k), n
         )
-        msg = gather_point_conv_inputs(x, pos, pos_t, idx)  # (G, O, S, K+1, C+3)
-        rows = valid & obj_mask[:, :, None, None]
         local_nn = self.point_conv.local_nn
+        lin = local_nn.layers[0].linear
+        h = point_conv_first_linear(x, pos, pos_t, idx, lin.kernel.get_value(), lin.bias.get_value())
         if train:
+            rows = valid & obj_mask[:, :, None, None]  # real edges of real objects
+            apply = lambda mlp, hc, mc: _mlp_rest(mlp, hc, mc, True)
             h = _per_cell_train(
-                local_nn, msg.reshape(g, -1, msg.shape[-1]), rows.reshape(g, -1), obj_mask.any(1)
-            ).reshape(msg.shape[:-1] + (-1,))
+                local_nn, apply, h.reshape(g, -1, h.shape[-1]), rows.reshape(g, -1), obj_mask.any(1)
+            ).reshape(h.shape[:-1] + (-1,))
         else:
-            h = local_nn(msg)
+            h = _mlp_rest(local_nn, h, None, False)
         return masked_max(h, valid, axis=-2), pos_t
 
 
@@ -294,7 +314,8 @@ class GlobalAbstraction(nnx.Module):
         if train:
             g, o, s, c = h.shape
             rows = jnp.broadcast_to(obj_mask[:, :, None], (g, o, s))
-            h = _per_cell_train(self.mlp, h.reshape(g, -1, c), rows.reshape(g, -1), obj_mask.any(1))
+            apply = lambda mlp, hc, mc: mlp(hc, mask=mc, train=True)
+            h = _per_cell_train(self.mlp, apply, h.reshape(g, -1, c), rows.reshape(g, -1), obj_mask.any(1))
             h = h.reshape(g, o, s, -1)
         else:
             h = self.mlp(h)
@@ -340,6 +361,15 @@ class PointNet2(nnx.Module):
     (``object_mask`` False; they must hold finite values) affect neither valid outputs nor
     statistics; valid objects are moved to the front of their group first, so holes in the mask are
     fine. Outputs of padded objects are zero.
+
+    Train-mode BatchNorm is the reference's, not an approximation: per-cell batch statistics (over
+    the real edges of a cell's objects in the SA stages, over its real sampled points in ``ga``)
+    and running statistics that take one momentum step per non-empty cell, in cell order — so a
+    batch of 64 cells moves them by 1 - 0.9**64 ~ 1, exactly as the reference's 64 calls do.
+
+    Sampling: the reference draws a random FPS start per object and stage on every call, also at
+    evaluation (``random_start=True``); pass ``fps_start=random_fps_start(key, ...)`` for that.
+    ``None`` (start 0) is the deterministic choice used by the parity tests.
     """
 
     def __init__(self, num_classes: int = 22, num_colors: int = 8, *, rngs: nnx.Rngs):
@@ -368,8 +398,9 @@ class PointNet2(nnx.Module):
           xyz: (M, P, 3) or (G, O, P, 3) positions (cell-normalized in the reference).
           rgb: same shape, colours (the point features ``x``).
           object_mask: (M,) or (G, O) bool, True for real objects; None = all real.
-          fps_start: (3, M) or (3, G, O) int FPS start per stage (``random_fps_start`` gives the
-            reference's random starts); None = start at point 0 in every stage.
+          fps_start: (3, M) or (3, G, O) int FPS start per stage, row l in [0, N_l) with
+            N = P, ceil(P/2), ceil(P/4) (``random_fps_start`` draws them as the reference does);
+            None = start at point 0 in every stage.
           train: BatchNorm uses per-group batch statistics and updates its running statistics.
           rng: unused (no dropout); accepted for the common call signature.
 
@@ -424,9 +455,9 @@ __all__ = [
     "PointNet2",
     "SetAbstraction",
     "farthest_point_sample",
-    "gather_point_conv_inputs",
     "masked_max",
     "num_fps_samples",
+    "point_conv_first_linear",
     "point_conv_neighbors",
     "radius_neighbors",
     "random_fps_start",
