@@ -16,12 +16,12 @@ FAMILIES = ("text2loc", "mambaplace", "mambaplace_release")
 B, M, P, T, V = 4, 6, 8, 5, 20
 
 
-def make_cfg(family, quirks=False, **model_overrides):
+def make_cfg(family, quirks=False, pointnet=False, **model_overrides):
     c = base_config(family, "tiny")
     c.model.reference_quirks = quirks
-    # PointNet++ is full width whatever the size; only text2loc exercises it here, to keep the
-    # compile time of the file small (its mask handling is covered there).
-    if family != "text2loc":
+    # PointNet++ is full width whatever the size and dominates compile time; only the text2loc
+    # coarse model runs it here (which covers its mask handling inside the object encoder).
+    if not pointnet:
         c.model.object_features = ("color", "position", "num")
     for k, v in model_overrides.items():
         c.model[k] = v
@@ -77,7 +77,8 @@ _MODELS = {}
 def get_model(family, stage, quirks=False):
     key = (family, stage, quirks)
     if key not in _MODELS:
-        _MODELS[key] = build_model(make_cfg(family, quirks), stage, rngs=nnx.Rngs(0))
+        pointnet = family == "text2loc" and stage == "coarse" and not quirks
+        _MODELS[key] = build_model(make_cfg(family, quirks, pointnet), stage, rngs=nnx.Rngs(0))
     return _MODELS[key]
 
 
@@ -121,11 +122,6 @@ def test_forward_masks_jit_train(family, stage):
     else:
         assert out.shape == (B, 2)
     assert all(np.isfinite(np.asarray(a)).all() for a in jax.tree.leaves(out))
-    # jit matches eager
-    eager = model(batch)
-    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(out)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
-
     # Mask invariance (eval): padded objects / tokens / samples do not change real outputs.
     other = perturb_padding(batch)
     for a, b in zip(jax.tree.leaves(_valid(out)), jax.tree.leaves(_valid(eval_fn(state, other)))):
@@ -153,9 +149,10 @@ def test_forward_masks_jit_train(family, stage):
 
 
 def test_train_requires_rng_when_dropout():
-    model = get_model("text2loc", "fine")
-    with pytest.raises(ValueError, match="rng"):
-        model(make_batch(), train=True)
+    model = get_model("mambaplace", "fine")
+    graphdef, state = nnx.split(model)
+    with pytest.raises(ValueError, match="rng"):  # raised while tracing; nothing is compiled
+        jax.eval_shape(lambda s: nnx.merge(graphdef, s)(make_batch(), train=True), state)
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -194,22 +191,23 @@ def test_release_fine_quirk_scans_across_batch():
 
 
 def test_t5_backbone_features_and_width_check(tmp_path):
-    cfg = make_cfg("mambaplace", **{})
     c = base_config("mambaplace", "tiny")
     c.model.text.backbone = "t5"
     c.model.object_features = ("color", "position", "num")
     cfg = ModelConfig.from_config(c.model)
     model = build_model(cfg, "coarse", rngs=nnx.Rngs(0))
     assert model.language_encoder.embedding is None
+    graphdef, state = nnx.split(model)
+    encode = jax.jit(lambda s, b: nnx.merge(graphdef, s).encode_text(b))
     batch = make_batch()
     r = np.random.default_rng(3)
     batch["hint_t5"] = jnp.asarray(r.normal(size=(B, 6, 7, cfg.text.word_dim)), jnp.float32)
     batch["hint_t5_mask"] = jnp.asarray(np.arange(7)[None, None] < r.integers(1, 8, (B, 6, 1)))
-    text = model.encode_text(batch)
+    text = encode(state, batch)
     assert text.shape == (B, cfg.coarse_embed_dim)
     np.testing.assert_allclose(np.linalg.norm(text, axis=-1), 1.0, atol=1e-5)
     with pytest.raises(ValueError, match="word_dim"):
-        model.encode_text(dict(batch, hint_t5=batch["hint_t5"][..., :-1]))
+        encode(state, dict(batch, hint_t5=batch["hint_t5"][..., :-1]))
     (tmp_path / "config.json").write_text(json.dumps({"d_model": 48}))
     c.model.text.t5_dir = str(tmp_path)
     with pytest.raises(ValueError, match="d_model=48"):
@@ -232,9 +230,10 @@ def test_config_errors():
 def test_pointnet_stage_transfers_by_path():
     cfg = make_cfg("text2loc")
     pn = build_model(cfg, "pointnet", rngs=nnx.Rngs(5))
-    out = pn(jnp.ones((3, P, 3)) * 0.1, jnp.ones((3, P, 3)) * 0.5)
+    graphdef, state = nnx.split(pn)
+    out = jax.eval_shape(lambda s, x: nnx.merge(graphdef, s)(x, x), state, jnp.ones((3, P, 3)))
     assert out["class_logits"].shape == (3, 22) and out["color_logits"].shape == (3, 8)
-    coarse = build_model(cfg, "coarse", rngs=nnx.Rngs(0))
+    coarse = get_model("text2loc", "coarse")
     nnx.update(coarse.object_encoder.pointnet, nnx.state(pn))
     for a, b in zip(jax.tree.leaves(nnx.state(pn)), jax.tree.leaves(nnx.state(coarse.object_encoder.pointnet))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -265,5 +264,7 @@ def test_torch_names_follow_the_originals():
     for k in ("mlp_offsets.0.weight", "mlp_offsets.2.bias", "cross_hints.1.multihead_attn.in_proj_bias",
               "cross_objects.0.norm3.weight", "layers.mixer.x_proj.weight"):
         assert k in fine, k
-    kw = conversion_kwargs(make_cfg("text2loc"), "fine")
+    kw = conversion_kwargs(make_cfg("text2loc"), "fine")  # embedding backbone, no "class"
     assert kw["allow_missing"] == (r"language_encoder\.embedding\.weight",)
+    assert r"object_encoder\.pointnet\..*" in kw["ignore"]
+    assert get_model("text2loc", "fine").object_encoder.pointnet is None

@@ -9,10 +9,10 @@ class | color | position | num (only the configured ``object_features``), then m
     num       (raw point count - mean) / std    -> num_encoder   get_mlp([1, 64, D])
     merge     concat (kD)                       -> mlp_merge     get_mlp([kD, D])  (k > 1 only)
 
-As in the reference, PointNet sees zero colours when "color" is not a feature, and all four
-branches and the merge are always built (so reference checkpoints load strictly). The unused
-``class_embedding`` / ``color_embedding`` of the reference are not built (listed as ignored in
-``torch_names``).
+As in the reference, PointNet sees zero colours when "color" is not a feature. Unlike the
+reference, only the configured branches are built (the others are None; ``torch_names`` ignores
+their checkpoint keys), and the reference's unused ``class_embedding`` / ``color_embedding`` are
+never built (ignored as well). ``mlp_merge`` is always built, as in the reference.
 """
 
 from __future__ import annotations
@@ -38,11 +38,12 @@ class ObjectEncoder(nnx.Module):
         self.cfg = cfg
         self.features = tuple(f for f in OBJECT_FEATURES if f in cfg.object_features)
         d = embed_dim
-        self.pointnet = PointNet2(cfg.num_classes, cfg.num_colors, rngs=rngs)
-        self.mlp_pointnet = MLP([POINTNET_DIM, d], final_relu=True, rngs=rngs)
-        self.color_encoder = MLP([3, 64, d], final_relu=True, rngs=rngs)
-        self.pos_encoder = MLP([3, 64, d], final_relu=True, rngs=rngs)
-        self.num_encoder = MLP([1, 64, d], final_relu=True, rngs=rngs)
+        use = self.features.__contains__
+        self.pointnet = PointNet2(cfg.num_classes, cfg.num_colors, rngs=rngs) if use("class") else None
+        self.mlp_pointnet = MLP([POINTNET_DIM, d], final_relu=True, rngs=rngs) if use("class") else None
+        self.color_encoder = MLP([3, 64, d], final_relu=True, rngs=rngs) if use("color") else None
+        self.pos_encoder = MLP([3, 64, d], final_relu=True, rngs=rngs) if use("position") else None
+        self.num_encoder = MLP([1, 64, d], final_relu=True, rngs=rngs) if use("num") else None
         self.mlp_merge = MLP([len(self.features) * d, d], final_relu=True, rngs=rngs)
 
     def __call__(

@@ -23,6 +23,9 @@ _COMMON_IGNORE = (
     r"language_encoder\.llm_model\..*",
 )
 
+_FEATURE_BRANCHES = {"class": ("pointnet", "mlp_pointnet"), "color": ("color_encoder",),
+                     "position": ("pos_encoder",), "num": ("num_encoder",)}
+
 TORCH_RENAMES: dict[str, dict[str, tuple[tuple[str, str], ...]]] = {
     "text2loc": {
         "pointnet": (),
@@ -58,8 +61,12 @@ def conversion_kwargs(cfg: ModelConfig, stage: str) -> dict:
     """``rename`` / ``ignore`` / ``allow_missing`` for ``load_torch_state`` of `stage`'s model."""
     if stage not in ("pointnet", "coarse", "fine"):
         raise ValueError(f"unknown stage {stage!r}")
-    allow_missing = ()
-    if stage != "pointnet" and cfg.text.backbone == "embedding":
-        allow_missing = (r"language_encoder\.embedding\.weight",)
-    return dict(rename=TORCH_RENAMES[cfg.family][stage], ignore=TORCH_IGNORE[cfg.family][stage],
-                allow_missing=allow_missing)
+    allow_missing, ignore = (), TORCH_IGNORE[cfg.family][stage]
+    if stage != "pointnet":
+        if cfg.text.backbone == "embedding":
+            allow_missing = (r"language_encoder\.embedding\.weight",)
+        # Branches of unconfigured object features are not built.
+        ignore = ignore + tuple(rf"object_encoder\.{name}\..*"
+                                for feature, names in _FEATURE_BRANCHES.items()
+                                if feature not in cfg.object_features for name in names)
+    return dict(rename=TORCH_RENAMES[cfg.family][stage], ignore=ignore, allow_missing=allow_missing)
