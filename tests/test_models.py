@@ -82,21 +82,18 @@ def get_model(family, stage, quirks=False):
     return _MODELS[key]
 
 
-def jitted(model, stage):
+def jitted(model):
     """(eval_fn(state, batch), train_fn(state, batch, rng) -> (out, new_state)) via split/merge."""
     graphdef, state = nnx.split(model)
 
-    def run(m, batch, train, rng):
-        return m(batch, train=train, rng=rng) if stage == "fine" else m(batch, train=train, rng=rng)
-
     @jax.jit
     def eval_fn(state, batch):
-        return run(nnx.merge(graphdef, state), batch, False, None)
+        return nnx.merge(graphdef, state)(batch)
 
     @jax.jit
     def train_fn(state, batch, rng):
         m = nnx.merge(graphdef, state)
-        out = run(m, batch, True, rng)
+        out = m(batch, train=True, rng=rng)
         return out, nnx.state(m)
 
     return state, eval_fn, train_fn
@@ -110,7 +107,7 @@ def _valid(x):
 @pytest.mark.parametrize("family", FAMILIES)
 def test_forward_masks_jit_train(family, stage):
     model = get_model(family, stage)
-    state, eval_fn, train_fn = jitted(model, stage)
+    state, eval_fn, train_fn = jitted(model)
     batch = make_batch()
     out = eval_fn(state, batch)
     if stage == "coarse":
