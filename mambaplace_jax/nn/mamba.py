@@ -228,7 +228,14 @@ class Mamba(nnx.Module):
         A = -jnp.exp(self.A_log[...])
         return delta, A, B, C
 
-    def __call__(self, x: Array, *, mask: Array | None = None) -> Array:
+    def __call__(
+        self,
+        x: Array,
+        *,
+        mask: Array | None = None,
+        train: bool = False,
+        rng: jax.Array | None = None,
+    ) -> Array:
         """Mix a sequence.
 
         Args:
@@ -237,10 +244,12 @@ class Mamba(nnx.Module):
             projection and after the conv (as HF does), their scan steps leave the state
             unchanged and their outputs are 0. With right padding, the real positions equal the
             unpadded run. ``None`` is the released MambaPlace behaviour (no masking).
+          train, rng: accepted for the project's call convention; the mixer has no dropout.
 
         Returns:
           (B, L, d_model).
         """
+        del train, rng
         x = _masked(x, mask)
         xi, z = jnp.split(self.in_proj(x), 2, axis=-1)
         xi = _masked(jax.nn.silu(self.conv1d(xi)), mask)
@@ -369,16 +378,25 @@ class Mamba2(nnx.Module):
         cdt = jnp.result_type(dt.dtype, jnp.float32)
         return jax.nn.softplus(dt.astype(cdt) + self.dt_bias[...].astype(cdt))
 
-    def __call__(self, x: Array, *, mask: Array | None = None) -> Array:
+    def __call__(
+        self,
+        x: Array,
+        *,
+        mask: Array | None = None,
+        train: bool = False,
+        rng: jax.Array | None = None,
+    ) -> Array:
         """Mix a sequence.
 
         Args:
           x: (B, L, d_model).
           mask: optional (B, L) bool, as in :meth:`Mamba.__call__`.
+          train, rng: accepted for the project's call convention; the mixer has no dropout.
 
         Returns:
           (B, L, d_model).
         """
+        del train, rng
         x = _masked(x, mask)
         z, xbc, dt = jnp.split(self.in_proj(x), [self.d_inner, self.d_inner + self.conv_dim], axis=-1)
         xbc = _masked(jax.nn.silu(self.conv1d(xbc)), mask)

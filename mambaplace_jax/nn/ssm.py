@@ -35,12 +35,13 @@ SCAN_MODES = ("associative", "sequential")
 def default_scan_mode(backend: str | None = None) -> str:
     """The scan mode used when ``mode=None``: ``"sequential"`` on CPU, ``"associative"`` elsewhere.
 
-    Measured with ``benchmarks/scan_vs_attention.py`` (2-core CPU, jax 0.10.2, fp32, B=8,
-    D=256, N=16; full table in BENCHMARKS_scan.md): ``lax.scan`` beat ``associative_scan`` at
-    every L from 8 to 2048 in forward (3-8x), forward+backward (1.6-3.4x) and compile time
-    (2-5x), and used far less memory. No accelerator was available to this measurement; the
-    accelerator default follows the published GPU reports (log-depth scan wins when the
-    sequential loop cannot fill the device; jax-anchors.md section 4.6).
+    Measured with ``benchmarks/scan_vs_attention.py`` (2-core CPU shared with other jobs, load
+    average 7-9, jax 0.10.2, fp32, B=8, D=256, N=16, L=8..2048; BENCHMARKS_scan.md): ``lax.scan``
+    was faster than ``associative_scan`` in forward+backward at every L but L=8 (a tie; 2.2-4.4x
+    from L=16 on), in forward at every L but L=16 (3-35x from L=32 on), compiled 1.9-7.4x faster
+    (fwd+bwd) and needed 3-4x less memory (XLA fwd+bwd buffers 870 vs 3339 MiB at L=2048). No
+    accelerator was available for this measurement; there the log-depth scan is the published
+    winner (jax-anchors.md section 4.6), so accelerators default to "associative".
 
     Args:
       backend: a JAX backend name; defaults to ``jax.default_backend()``.
@@ -106,7 +107,8 @@ def _linear_scan(
 
         # Checkpointing the step keeps only the per-step carry h for backward, not the
         # step's (B, D, N) intermediates.
-        step = jax.checkpoint(step) if checkpoint else step
+        # (prevent_cse=False is the documented setting inside scan.)
+        step = jax.checkpoint(step, prevent_cse=False) if checkpoint else step
         h0 = jnp.zeros(state_shape, inputs[0].dtype)
         time_major = tuple(jnp.moveaxis(v, 1, 0) for v in inputs)
         _, ys = jax.lax.scan(step, h0, time_major, reverse=reverse)
