@@ -1,0 +1,85 @@
+"""Eval-mode model functions over a trained state, and the retrieval evaluation of a split."""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import jax
+import numpy as np
+
+from mambaplace_jax.data import batching
+from mambaplace_jax.data.split_view import SplitData
+from mambaplace_jax.eval import metrics
+from mambaplace_jax.train import steps
+from mambaplace_jax.train.sharding import data_mesh, shard_batch
+
+
+class Encoder:
+    """Jitted eval-mode ``encode_text`` / ``encode_cells`` / ``fine`` of one state.
+
+    Each compiles once per batch shape; running BatchNorm statistics, no dropout.
+    """
+
+    def __init__(self, graphdef, params, rest):
+        self.params, self.rest = params, rest
+
+        def method(name):
+            def run(params, rest, batch):
+                model = steps.merge(graphdef, params, rest)
+                fn = getattr(model, name) if name else model
+                return fn(batch, train=False, rng=None)
+            return jax.jit(run)
+
+        self._text, self._cells, self._fine = method("encode_text"), method("encode_cells"), method(None)
+
+    def _run(self, fn, batch, mesh):
+        return np.asarray(fn(self.params, self.rest, shard_batch(batch, mesh)))
+
+    def encode_text(self, batch, mesh):
+        return self._run(self._text, batch, mesh)
+
+    def encode_cells(self, batch, mesh):
+        return self._run(self._cells, batch, mesh)
+
+    def fine(self, batch, mesh):
+        return self._run(self._fine, batch, mesh)
+
+
+def _iterate(it: batching.BatchIterator, features: Optional[Callable]):
+    for _ in range(it.batches_per_epoch):
+        batch = next(it)
+        yield features(batch) if features is not None else batch
+
+
+def embed_cells(enc: Encoder, data: SplitData, config, *, seed: int = 0) -> np.ndarray:
+    """Cell embeddings (C, D) of every cell of the split, in order (the retrieval database)."""
+    bs = config.eval.batch_size
+    mesh = data_mesh(bs)
+    it = batching.BatchIterator(data, "cells", bs, seed=seed, num_points=config.data.num_points,
+                                max_objects=config.data.max_objects_coarse)
+    return np.concatenate([enc.encode_cells(b, mesh)[b["valid"]] for b in _iterate(it, None)])
+
+
+def embed_split(enc: Encoder, data: SplitData, config, tokenizer, *,
+                features: Optional[Callable] = None, seed: int = 0):
+    """Cell embeddings (C, D) of every cell and text embeddings (Q, D) of every pose, in order."""
+    bs = config.eval.batch_size
+    mesh = data_mesh(bs)
+    common = dict(seed=seed, num_points=config.data.num_points,
+                  max_objects=config.data.max_objects_coarse)
+    cells = embed_cells(enc, data, config, seed=seed)
+    texts = []
+    for b in _iterate(batching.BatchIterator(data, "coarse", bs, tokenizer=tokenizer,
+                                             max_tokens=config.data.token_len, **common), features):
+        texts.append(enc.encode_text(b, mesh)[b["valid"]])
+    return cells, np.concatenate(texts)
+
+
+def evaluate_retrieval(enc: Encoder, data: SplitData, config, tokenizer, *,
+                       features: Optional[Callable] = None) -> dict:
+    """Retrieval recall@k by exact best-cell hit (reference D), plus what later stages reuse."""
+    cell_emb, text_emb = embed_split(enc, data, config, tokenizer, features=features,
+                                     seed=config.seed)
+    top = metrics.top_k_cells(text_emb, cell_emb, max(config.eval.top_k))
+    return {"retrieval_recall": metrics.retrieval_recall(top, data.pose_cell, config.eval.retrieval_k),
+            "top": top, "cell_emb": cell_emb, "text_emb": text_emb}

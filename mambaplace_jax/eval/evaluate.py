@@ -1,0 +1,86 @@
+"""``mambaplace evaluate``: the paper's tables for one split of a trained work dir, and its plots.
+
+Prints retrieval recall (Table II layout: R@1/3/5) and, with a fine checkpoint, localization
+recall (Table I layout: eps 5/10/15 m for top 1/5/10) and the fine stage's mean error in the
+ground-truth cell (see ``pipeline``). ``--json`` prints one object instead::
+
+    {"split": "val", "num_queries": n, "num_cells": n,
+     "retrieval_recall": {"1": r, "3": r, "5": r},
+     "localization_recall": {"1": {"5": r, "10": r, "15": r}, "5": {...}, "10": {...}},
+     "fine_mean_error_m": e}
+
+(the last two keys only with a fine checkpoint). Always writes ``W/recall_vs_k_<split>.png``
+and ``W/tsne_<split>.png``; progress and file names go to stderr with ``--json``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from mambaplace_jax.eval import pipeline, plots
+from mambaplace_jax.eval.workdir import data_dir, load_workdir
+
+
+def format_tables(res: pipeline.EvalResult, method: str) -> str:
+    """The tables as text, one row for ``method``, laid out like the paper's Tables II and I."""
+    r = res.retrieval_recall
+    ks = list(r)
+    name_w = max(len(method), 12)
+    lines = [f"split {res.split}: {res.num_queries} queries, {res.num_cells} cells", "",
+             "Retrieval recall (Table II; best cell among the top k)",
+             f"{'':{name_w}}  " + "  ".join(f"{'k=' + k:>6}" for k in ks),
+             f"{method:{name_w}}  " + "  ".join(f"{r[k]:6.3f}" for k in ks)]
+    if res.localization_recall is not None:
+        loc = res.localization_recall
+        eps = list(next(iter(loc.values())))
+        cells = {k: "/".join(f"{v[e]:.2f}" for e in eps) for k, v in loc.items()}
+        width = max(max(len(c) for c in cells.values()), 8)
+        lines += ["", "Localization recall (Table I; error < " + "/".join(eps) + " m)",
+                  f"{'':{name_w}}  " + "  ".join(f"{'k=' + k:>{width}}" for k in loc),
+                  f"{method:{name_w}}  " + "  ".join(f"{cells[k]:>{width}}" for k in loc),
+                  "", f"fine mean error in the ground-truth cell: {res.fine_mean_error_m:.2f} m"]
+    else:
+        lines += ["", "(no fine checkpoint: localization recall needs "
+                  "python train.py --stage fine --workdir W)"]
+    return "\n".join(lines)
+
+
+def write_plots(res: pipeline.EvalResult, workdir, *, seed: int = 0) -> list:
+    """``recall_vs_k_<split>.png`` and ``tsne_<split>.png`` in the work dir; returns the paths."""
+    curve = plots.plot_recall_vs_k(workdir / f"recall_vs_k_{res.split}.png", res.retrieval_curve,
+                                   res.localization_curve,
+                                   title=f"recall vs k ({res.split}, {res.num_queries} queries)")
+    tsne = plots.plot_tsne(workdir / f"tsne_{res.split}.png", res.text_emb, res.cell_emb,
+                           res.pose_cell, seed=seed,
+                           title=f"t-SNE of text and cell embeddings ({res.split})")
+    return [curve, tsne]
+
+
+def cli_evaluate(args) -> int:
+    from mambaplace_jax.data import store
+    from mambaplace_jax.data.split_view import SplitData
+
+    def log(msg):
+        print(msg, file=sys.stderr if args.json else sys.stdout, flush=True)
+
+    wd = load_workdir(args.workdir)
+    config = wd.config
+    root = data_dir(config, args.data, log=log)
+    dataset = store.load_dataset(root, splits=[args.split])
+    try:
+        data = SplitData(dataset, args.split)
+    except ValueError as e:
+        from mambaplace_jax.cli import UserError
+
+        raise UserError(f"{e}; pass --data with a dataset that has a {args.split} split") from None
+    log(f"evaluating {wd.family} ({wd.path}; coarse step {wd.coarse.step}"
+        + (f", fine step {wd.fine.step}" if wd.fine else ", no fine checkpoint") + f") on {root}")
+    res = pipeline.run(wd, data, progress=True, log=log)
+    paths = write_plots(res, wd.path, seed=int(config.seed))
+    if args.json:
+        print(json.dumps(res.to_json()))
+    else:
+        print(format_tables(res, wd.family))
+    log("wrote " + ", ".join(str(p) for p in paths))
+    return 0

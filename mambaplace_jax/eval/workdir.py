@@ -1,0 +1,172 @@
+"""Load a trained work dir (``train.loop`` layout) for evaluation and localization.
+
+For each stage present (coarse required, fine optional) the BEST checkpoint (by the stage's
+``loop.BEST_METRIC``) is restored into a freshly built model of the config stored in that
+checkpoint's meta, so a work dir whose ``config.json`` was overwritten by a later stage still
+rebuilds each model exactly as it was trained. Every failure a user can fix is a
+``cli.UserError`` with one line saying what to do.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+import jax.numpy as jnp
+import ml_collections
+
+from mambaplace_jax.cli import UserError
+from mambaplace_jax.data import text
+from mambaplace_jax.eval import embed
+from mambaplace_jax.train import loop, steps
+from mambaplace_jax.train.checkpointing import Checkpointer
+from mambaplace_jax.train.sharding import replicate
+
+
+@dataclasses.dataclass
+class StageModel:
+    """One restored stage: its config, checkpoint step, and the split model."""
+
+    stage: str
+    step: int
+    config: ml_collections.ConfigDict
+    meta: dict
+    graphdef: Any
+    params: Any
+    rest: Any
+    _encoders: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    def encoder(self, mesh) -> embed.Encoder:
+        """An ``embed.Encoder`` with the state replicated on ``mesh`` (cached per device set)."""
+        key = tuple(d.id for d in mesh.devices.flat)
+        if key not in self._encoders:
+            params, rest = replicate((self.params, self.rest), mesh)
+            self._encoders[key] = embed.Encoder(self.graphdef, params, rest)
+        return self._encoders[key]
+
+
+@dataclasses.dataclass
+class TrainedWorkdir:
+    """A loaded work dir: ``config`` is the coarse stage's config (data, eval settings)."""
+
+    path: Path
+    family: str
+    tokenizer: text.WordTokenizer
+    coarse: StageModel
+    fine: Optional[StageModel]
+
+    @property
+    def config(self) -> ml_collections.ConfigDict:
+        return self.coarse.config
+
+
+def _train_hint(stage: str, workdir: Path) -> str:
+    return f"train it with python train.py --stage {stage} --workdir {workdir}"
+
+
+def _has_steps(ckdir: Path) -> bool:
+    # Orbax steps are numeric directories; a bare (or temporary-only) folder holds none.
+    return ckdir.is_dir() and any(p.is_dir() and p.name.isdigit() for p in ckdir.iterdir())
+
+
+def load_stage(workdir: Path, stage: str, family: str, vocab_size: int) -> Optional[StageModel]:
+    """Restore the best checkpoint of ``stage``; None when the stage has no checkpoint."""
+    ckdir = workdir / "checkpoints" / stage
+    if not _has_steps(ckdir):
+        return None
+    metric, mode = loop.BEST_METRIC[stage]
+    ck = Checkpointer(str(ckdir), best_metric=metric, best_mode=mode)
+    try:
+        step = ck.best_step()
+        if step is None:
+            return None
+        try:
+            meta = ck.restore_meta(step)
+        except Exception as e:  # noqa: BLE001 - any unreadable meta is the same user error
+            raise UserError(f"{ckdir} step {step}: unreadable checkpoint meta "
+                            f"({type(e).__name__}); {_train_hint(stage, workdir)} again") from None
+        ck_family = meta.get("family")
+        if ck_family != family:
+            raise UserError(f"{ckdir} holds a {ck_family!r} {stage} checkpoint but "
+                            f"{workdir / 'config.json'} says {family!r}; evaluate each model "
+                            f"family from its own --workdir")
+        if "config" not in meta:
+            raise UserError(f"{ckdir} step {step}: the checkpoint meta has no config; "
+                            f"{_train_hint(stage, workdir)} again")
+        config = ml_collections.ConfigDict(meta["config"])
+        try:
+            model = loop.build_stage_model(config, stage, vocab_size)
+        except (ValueError, KeyError, TypeError) as e:
+            raise UserError(f"{ckdir} step {step}: its config does not build a {family!r} "
+                            f"{stage} model ({_one_line(e)})") from None
+        graphdef, params, rest = steps.split_model(model)
+        del model
+        tx = loop.make_tx(getattr(config.train, stage), params)
+        abstract = steps.TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
+                                    opt_state=tx.init(params))
+        try:
+            state, _ = ck.restore(step, abstract)
+        except Exception as e:  # noqa: BLE001 - Orbax raises several types for a misfit tree
+            raise UserError(f"the {stage} checkpoint {ckdir} step {step} does not fit the "
+                            f"{family!r} {stage} model of its config ({_one_line(e)}); "
+                            f"{_train_hint(stage, workdir)} into a fresh --workdir") from None
+    finally:
+        ck.close()
+    return StageModel(stage=stage, step=int(step), config=config, meta=meta, graphdef=graphdef,
+                      params=state.params, rest=state.rest)
+
+
+def load_workdir(workdir: str | Path, *, need_coarse: bool = True) -> TrainedWorkdir:
+    """Load the tokenizer and the best coarse (and, if present, fine) checkpoint of a work dir.
+
+    Raises:
+      UserError: no such work dir, no config.json / tokenizer.json, no coarse checkpoint, a
+        checkpoint of another family than config.json says, or one that does not fit the model.
+    """
+    path = Path(workdir).absolute()
+    if not path.is_dir():
+        raise UserError(f"work dir {path} does not exist; {_train_hint('coarse', path)}")
+    cfg_file, tok_file = path / "config.json", path / "tokenizer.json"
+    if not cfg_file.is_file() or not tok_file.is_file():
+        missing = cfg_file.name if not cfg_file.is_file() else tok_file.name
+        raise UserError(f"{path} is not a trained work dir (no {missing}); "
+                        f"{_train_hint('coarse', path)}")
+    try:
+        family = json.loads(cfg_file.read_text())["model"]["family"]
+        tokenizer = text.WordTokenizer.from_json(tok_file.read_text())
+    except (ValueError, KeyError, TypeError) as e:
+        raise UserError(f"{path}: corrupt config.json or tokenizer.json ({_one_line(e)}); "
+                        f"{_train_hint('coarse', path)} into a fresh --workdir") from None
+    coarse = load_stage(path, "coarse", family, tokenizer.vocab_size)
+    if coarse is None and need_coarse:
+        raise UserError(f"{path} has no coarse checkpoint; {_train_hint('coarse', path)}")
+    fine = load_stage(path, "fine", family, tokenizer.vocab_size)
+    return TrainedWorkdir(path=path, family=family, tokenizer=tokenizer, coarse=coarse, fine=fine)
+
+
+def hint_features(config) -> Optional[loop.HintFeatures]:
+    """The frozen-T5 batch transform of a stage config (None with the embedding backbone)."""
+    if config.model.text.backbone != "t5":
+        return None
+    try:
+        return loop.HintFeatures(config, loop.default_cache_dir(config))
+    except loop.UserError as e:
+        raise UserError(str(e)) from None
+
+
+def data_dir(config, override: Optional[str], *, log=print) -> Path:
+    """``--data`` if given, else the training data of the config (as ``train.py`` resolved it)."""
+    if override:
+        config = ml_collections.ConfigDict(config.to_dict())
+        config.data.dir = str(override)
+    try:
+        return loop.resolve_data_dir(config, log=log)
+    except loop.UserError as e:
+        raise UserError(str(e)) from None
+
+
+def _one_line(e: BaseException, limit: int = 160) -> str:
+    msg = " ".join(str(e).split()) or type(e).__name__
+    return msg if len(msg) <= limit else msg[:limit - 3] + "..."
