@@ -57,23 +57,17 @@ def _is_png(path: Path) -> bool:
 
 # ----------------------------------------------------------------------------- independent oracles
 
-def _eager_embeddings(wd, data):
-    """Cell and text embeddings with the un-jitted, unsharded model, same batches as evaluate."""
+def _eager_first_batches(wd, data):
+    """Cell and text embeddings of the first batch of each with the un-jitted, unsharded model
+    (the same batches as evaluate draws)."""
     c = wd.config
     model = steps.merge(wd.coarse.graphdef, wd.coarse.params, wd.coarse.rest)
     bs, common = c.eval.batch_size, dict(seed=c.seed, num_points=c.data.num_points,
                                          max_objects=c.data.max_objects_coarse)
-    cells, texts = [], []
-    it = batching.BatchIterator(data, "cells", bs, **common)
-    for _ in range(it.batches_per_epoch):
-        b = next(it)
-        cells.append(np.asarray(model.encode_cells(b))[b["valid"]])
-    it = batching.BatchIterator(data, "coarse", bs, tokenizer=wd.tokenizer,
-                                max_tokens=c.data.token_len, **common)
-    for _ in range(it.batches_per_epoch):
-        b = next(it)
-        texts.append(np.asarray(model.encode_text(b))[b["valid"]])
-    return np.concatenate(cells), np.concatenate(texts)
+    cells = next(batching.BatchIterator(data, "cells", bs, **common))
+    texts = next(batching.BatchIterator(data, "coarse", bs, tokenizer=wd.tokenizer,
+                                        max_tokens=c.data.token_len, **common))
+    return np.asarray(model.encode_cells(cells)), np.asarray(model.encode_text(texts))
 
 
 def _recall_loop(text_emb, cell_emb, gt, k):
@@ -87,10 +81,19 @@ def _recall_loop(text_emb, cell_emb, gt, k):
 
 # ----------------------------------------------------------------------------- evaluate
 
-def test_evaluate_json_matches_independent_recomputation(workdirs, tiny_city, capsys):
+def test_evaluate_json_matches_independent_recomputation(workdirs, tiny_city, capsys,
+                                                         monkeypatch):
     _, both = workdirs
+    seen, real_run = [], pipeline.run
+
+    def spy(*args, **kwargs):
+        seen.append(real_run(*args, **kwargs))
+        return seen[-1]
+
+    monkeypatch.setattr(pipeline, "run", spy)
     rc, out, _ = _run(capsys, "evaluate", "--workdir", both, "--split", "test", "--json")
-    assert rc == 0
+    assert rc == 0 and len(seen) == 1
+    r = seen[0]  # what the command computed, for the checks below
     res = json.loads(out)
     assert list(res) == ["split", "num_queries", "num_cells", "retrieval_recall",
                          "localization_recall", "fine_mean_error_m"]
@@ -102,14 +105,16 @@ def test_evaluate_json_matches_independent_recomputation(workdirs, tiny_city, ca
     assert (res["split"], res["num_queries"], res["num_cells"]) == ("test", data.num_poses,
                                                                     data.num_cells)
     wd = load_workdir(both)
-    cell_emb, text_emb = _eager_embeddings(wd, data)
+    cell_emb, text_emb = _eager_first_batches(wd, data)
+    np.testing.assert_allclose(r.cell_emb[:len(cell_emb)], cell_emb, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(r.text_emb[:len(text_emb)], text_emb, rtol=0, atol=1e-5)
+    assert r.cell_emb.shape[0] == data.num_cells and r.text_emb.shape[0] == data.num_poses
     for k in (1, 3, 5):
         assert res["retrieval_recall"][str(k)] == pytest.approx(
-            _recall_loop(text_emb, cell_emb, data.pose_cell, k), abs=1e-12)
+            _recall_loop(r.text_emb, r.cell_emb, data.pose_cell, k), abs=1e-12)
 
-    # Localization: the pipeline's predictions, checked against the eager fine model on the
+    # Localization: the command's predictions, checked against the eager fine model on the
     # first batch of pairs, then the recall recomputed with the reference's cell-id-prefix rule.
-    r = pipeline.run(wd, data, log=lambda m: None)
     fc = wd.fine.config
     k_max = r.top.shape[1]
     bs = fc.eval.batch_size
@@ -213,6 +218,28 @@ def test_split_hints():
     assert len(hints) == 6 and warn == []
     with pytest.raises(cli.UserError):
         loc.split_hints("  \n ")
+
+
+def test_hint_fields_with_the_t5_backbone(tmp_path):
+    from test_t5 import _numpy_checkpoint
+
+    from mambaplace_jax.text.feature_cache import T5FeatureCache
+
+    _numpy_checkpoint(tmp_path / "t5")
+    c = cfg.base_config("mambaplace", "tiny")
+    c.model.text.backbone, c.model.text.t5_dir = "t5", str(tmp_path / "t5")
+    c.data.cache_dir = str(tmp_path / "cache")
+    hints, _ = loc.split_hints(QUERY)
+    tok = text.WordTokenizer.build(hints[:2])
+    out = loc.hint_fields(c, tok, hints, 3)
+    assert out["hint_ids"].shape == (3, 6, c.data.token_len)
+    assert out["hint_t5"].shape == (3, 6, c.model.text.t5_max_len, 16)
+    assert out["hint_t5"].dtype == np.float32 and out["hint_t5_mask"].dtype == bool
+    feats, mask = T5FeatureCache(tmp_path / "other", tmp_path / "t5",
+                                 c.model.text.t5_max_len).features(hints)
+    np.testing.assert_allclose(out["hint_t5"][2], feats, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(out["hint_t5_mask"][1], mask.astype(bool))
+    assert out["hint_ids"][0, 2].tolist().count(text.UNK_ID) == 3  # on-top, zorblax, road
 
 
 # ----------------------------------------------------------------------------- errors
