@@ -56,6 +56,9 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
         num_points_mean=1826.6844940968194,  # reference standardization of the raw point count
         num_points_std=2516.8905096993817,
         fps_random_start=True,
+        # The class feature from the object's label (the reference's --class_embed) instead of
+        # PointNet++: PointNet++ costs seconds per CPU step, so the CPU sizes use the label.
+        class_embed=not paper,
         text=ml_collections.ConfigDict(dict(
             backbone="embedding",  # "embedding" (learned, offline default) or "t5" (frozen)
             t5_dir="",  # a local Hugging Face T5 directory (config.json + model.safetensors)

@@ -14,3 +14,15 @@ _cache = os.path.join(os.path.expanduser("~"), ".cache", "mambaplace-jax-tests-x
 jax.config.update("jax_compilation_cache_dir", _cache)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_city(tmp_path_factory):
+    """The tiny synthetic city, generated once per test session."""
+    from mambaplace_jax.data import synthetic
+
+    path, _ = synthetic.generate_dataset(tmp_path_factory.mktemp("city") / "tiny", "tiny", 0,
+                                         progress=False)
+    return path

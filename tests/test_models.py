@@ -19,6 +19,7 @@ B, M, P, T, V = 4, 6, 8, 5, 20
 def make_cfg(family, quirks=False, pointnet=False, **model_overrides):
     c = base_config(family, "tiny")
     c.model.reference_quirks = quirks
+    c.model.class_embed = False  # the reference default: the class feature from PointNet++
     # PointNet++ is full width whatever the size and dominates compile time; only the text2loc
     # coarse model runs it here (which covers its mask handling inside the object encoder).
     if not pointnet:
@@ -265,3 +266,24 @@ def test_torch_names_follow_the_originals():
     assert kw["allow_missing"] == (r"language_encoder\.embedding\.weight",)
     assert r"object_encoder\.pointnet\..*" in kw["ignore"]
     assert get_model("text2loc", "fine").object_encoder.pointnet is None
+
+
+def test_class_embed_reads_the_label_and_maps_like_the_reference():
+    from mambaplace_jax.data.scene import CLASSES, KNOWN_CLASSES
+    from mambaplace_jax.models.object_encoder import CLASS_EMBED_INDEX, ObjectEncoder
+
+    cfg = make_cfg("text2loc", pointnet=True, class_embed=True)
+    enc = ObjectEncoder(cfg, 16, rngs=nnx.Rngs(0))
+    assert enc.pointnet is None and enc.class_embedding is not None
+    assert [KNOWN_CLASSES[i - 1] for i in np.asarray(CLASS_EMBED_INDEX)] == list(CLASSES)
+    rng = np.random.default_rng(0)
+    batch = {"xyz": np.zeros((2, 3, 4, 3), np.float32), "rgb": np.zeros((2, 3, 4, 3), np.float32),
+             "object_color": rng.random((2, 3, 3), np.float32),
+             "object_center": rng.random((2, 3, 3), np.float32),
+             "object_num_points": rng.random((2, 3), np.float32) * 100,
+             "object_label": np.array([[0, 1, 2], [0, 5, 21]], np.int32)}
+    mask = np.ones((2, 3), bool)
+    a = enc(batch, object_mask=mask)
+    b = enc({**batch, "object_label": np.array([[0, 1, 2], [0, 6, 21]], np.int32)}, object_mask=mask)
+    assert np.abs(np.asarray(a - b))[1, 1].max() > 0  # the label changes the object's vector
+    np.testing.assert_array_equal(np.asarray(a)[0], np.asarray(b)[0])

@@ -224,6 +224,7 @@ def jax_model(stage):
     c = base_config("text2loc", "tiny")
     m = c.model
     m.reference_quirks = QUIRKS
+    m.class_embed = False  # the reference default: PointNet++ class features
     m.coarse_embed_dim = m.fine_embed_dim = D
     m.cell.ff_dim, m.fine.ff_dim = 2 * D, 4 * D
     m.text.backbone, m.text.word_dim = "t5", W

@@ -78,6 +78,7 @@ class ModelConfig:
     num_points_mean: float = 1826.6844940968194
     num_points_std: float = 2516.8905096993817
     fps_random_start: bool = True
+    class_embed: bool = False  # the reference's --class_embed: class feature from the label
     num_classes: int = 22
     num_colors: int = 8
     text: TextConfig = TextConfig()

@@ -4,6 +4,8 @@ Per object up to four D-dim vectors, each L2-normalized, concatenated in the ref
 class | color | position | num (only the configured ``object_features``), then merged::
 
     class     PointNet++ features2 (256)        -> mlp_pointnet  get_mlp([256, D])
+              or, with ``class_embed`` (the reference's ``--class_embed``), the class label
+              -> class_embedding Embedding(23, D) (known classes i+1, 0 = <unk>)
     color     mean rgb of the object (3)        -> color_encoder get_mlp([3, 64, D])
     position  object centre (3)                 -> pos_encoder   get_mlp([3, 64, D])
     num       (raw point count - mean) / std    -> num_encoder   get_mlp([1, 64, D])
@@ -11,8 +13,10 @@ class | color | position | num (only the configured ``object_features``), then m
 
 As in the reference, PointNet sees zero colours when "color" is not a feature. Unlike the
 reference, only the configured branches are built (the others are None; ``torch_names`` ignores
-their checkpoint keys), and the reference's unused ``class_embedding`` / ``color_embedding`` are
-never built (ignored as well). ``mlp_merge`` is always built, as in the reference.
+their checkpoint keys); ``class_embedding`` is built only with ``class_embed`` and the reference's
+unused ``color_embedding`` never. ``mlp_merge`` is always built, as in the reference.
+``class_embed`` reads the object's label instead of its points: it is what makes CPU training
+fast (PointNet++ dominates the cost), at the price of using ground-truth classes for the map.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from mambaplace_jax.data.scene import CLASSES, KNOWN_CLASSES
 from mambaplace_jax.nn.mlp import MLP
 from mambaplace_jax.nn.pointnet import PointNet2, random_fps_start
 
@@ -28,6 +33,8 @@ from .common import l2_normalize
 from .config import OBJECT_FEATURES, ModelConfig
 
 POINTNET_DIM = 256  # PointNet2 features2
+# CLASSES index -> the reference's class_embedding row (alphabetical known classes from 1).
+CLASS_EMBED_INDEX = jnp.array([KNOWN_CLASSES.index(c) + 1 for c in CLASSES], jnp.int32)
 
 
 class ObjectEncoder(nnx.Module):
@@ -39,8 +46,11 @@ class ObjectEncoder(nnx.Module):
         self.features = tuple(f for f in OBJECT_FEATURES if f in cfg.object_features)
         d = embed_dim
         use = self.features.__contains__
-        self.pointnet = PointNet2(cfg.num_classes, cfg.num_colors, rngs=rngs) if use("class") else None
-        self.mlp_pointnet = MLP([POINTNET_DIM, d], final_relu=True, rngs=rngs) if use("class") else None
+        points = use("class") and not cfg.class_embed
+        self.pointnet = PointNet2(cfg.num_classes, cfg.num_colors, rngs=rngs) if points else None
+        self.mlp_pointnet = MLP([POINTNET_DIM, d], final_relu=True, rngs=rngs) if points else None
+        self.class_embedding = (nnx.Embed(len(CLASSES) + 1, d, rngs=rngs)
+                                if use("class") and cfg.class_embed else None)
         self.color_encoder = MLP([3, 64, d], final_relu=True, rngs=rngs) if use("color") else None
         self.pos_encoder = MLP([3, 64, d], final_relu=True, rngs=rngs) if use("position") else None
         self.num_encoder = MLP([1, 64, d], final_relu=True, rngs=rngs) if use("num") else None
@@ -58,7 +68,7 @@ class ObjectEncoder(nnx.Module):
 
         Args:
           batch: ``xyz``, ``rgb`` (B, M, P, 3); ``object_color``, ``object_center`` (B, M, 3);
-            ``object_num_points`` (B, M) raw counts.
+            ``object_num_points`` (B, M) raw counts; ``object_label`` (B, M) with ``class_embed``.
           object_mask: (B, M) bool, the slots that count as objects: PointNet runs on them (the
             others get zero PointNet features) and, in train mode, only they enter the BatchNorm
             statistics. Outputs of the other slots are finite but meaningless.
@@ -71,7 +81,9 @@ class ObjectEncoder(nnx.Module):
         """
         cfg = self.cfg
         feats = []
-        if "class" in self.features:
+        if self.class_embedding is not None:
+            feats.append(self.class_embedding(CLASS_EMBED_INDEX[batch["object_label"]]))
+        elif "class" in self.features:
             xyz = batch["xyz"]
             rgb = batch["rgb"] if "color" in self.features else jnp.zeros_like(batch["rgb"])
             start = None

@@ -19,7 +19,7 @@ from .config import ModelConfig
 
 # Always present in reference checkpoints, never used with the default flags.
 _COMMON_IGNORE = (
-    r"object_encoder\.(class|color)_embedding\.weight",
+    r"object_encoder\.color_embedding\.weight",
     r"language_encoder\.llm_model\..*",
 )
 
@@ -66,7 +66,8 @@ def conversion_kwargs(cfg: ModelConfig, stage: str) -> dict:
         if cfg.text.backbone == "embedding":
             allow_missing = (r"language_encoder\.embedding\.weight",)
         # Branches of unconfigured object features are not built.
-        ignore = ignore + tuple(rf"object_encoder\.{name}\..*"
-                                for feature, names in _FEATURE_BRANCHES.items()
-                                if feature not in cfg.object_features for name in names)
+        unused = [name for feature, names in _FEATURE_BRANCHES.items()
+                  if feature not in cfg.object_features for name in names]
+        unused += list(_FEATURE_BRANCHES["class"]) if cfg.class_embed else ["class_embedding"]
+        ignore = ignore + tuple(rf"object_encoder\.{name}\..*" for name in unused)
     return dict(rename=TORCH_RENAMES[cfg.family][stage], ignore=ignore, allow_missing=allow_missing)

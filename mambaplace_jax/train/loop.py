@@ -1,0 +1,361 @@
+"""``train_and_evaluate(config, workdir, stage)``: the whole training job of one stage.
+
+Work-dir layout (shared by the stages of one model)::
+
+    config.json                 the resolved config of the last stage started
+    tokenizer.json              the word vocabulary (built once from the training hints)
+    checkpoints/<stage>/        Orbax steps: latest N + the best by the validation metric
+    metrics.jsonl, tensorboard/ one row per logged step / evaluation, with "stage"
+    curves_<stage>.png          training curves, written at the end
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from flax import nnx
+from tqdm.auto import tqdm
+
+from mambaplace_jax.data import batching, store, text
+from mambaplace_jax.data.split_view import SplitData
+from mambaplace_jax.eval import embed
+from mambaplace_jax.models import ModelConfig, build_model
+from mambaplace_jax.train import steps
+from mambaplace_jax.train.checkpointing import Checkpointer
+from mambaplace_jax.train.metrics_log import MetricsLog, plot_curves
+from mambaplace_jax.train.sharding import data_mesh, replicate, shard_batch
+
+STAGES = ("pointnet", "coarse", "fine")
+# What ranks checkpoints per stage, and in which direction.
+BEST_METRIC = {"pointnet": ("val_class_acc", "max"), "coarse": ("val_r5", "max"),
+               "fine": ("val_mean_error", "min")}
+
+
+class TrainingError(RuntimeError):
+    """The run cannot go on (e.g. a non-finite loss); the last good checkpoint is kept."""
+
+
+class UserError(ValueError):
+    """Bad arguments, data or work dir: a one-line message saying what to do."""
+
+
+# ----------------------------------------------------------------------------- data
+
+def default_cache_dir(config) -> Path:
+    return Path(config.data.cache_dir or os.environ.get("MAMBAPLACE_CACHE")
+                or Path.home() / ".cache" / "mambaplace-jax")
+
+
+def resolve_data_dir(config, *, log=print) -> Path:
+    """``config.data.dir``, or the synthetic city of ``config.data.preset`` (generated once)."""
+    if config.data.dir:
+        path = Path(config.data.dir)
+        if not (path / store.MANIFEST).is_file():
+            raise UserError(f"--data {path} is not a dataset directory (no {store.MANIFEST}); "
+                            "create one with `mambaplace make-synthetic` or "
+                            "`mambaplace import-kitti360pose`")
+        return path
+    from mambaplace_jax.data import synthetic
+
+    path = default_cache_dir(config) / f"synthetic-{config.data.preset}-seed{config.data.synthetic_seed}"
+    if not (path / store.MANIFEST).is_file():
+        log(f"generating the synthetic {config.data.preset!r} city into {path} (once; cached)")
+        synthetic.generate_dataset(path, config.data.preset, config.data.synthetic_seed,
+                                   overwrite=True)
+    return path
+
+
+def load_tokenizer(workdir: Path, train_data: SplitData) -> text.WordTokenizer:
+    """The work dir's vocabulary; built from the training hints the first time."""
+    path = workdir / "tokenizer.json"
+    if path.exists():
+        return text.WordTokenizer.from_json(path.read_text())
+    tok = text.WordTokenizer.build(train_data.sentences())
+    path.write_text(tok.to_json())
+    return tok
+
+
+class HintFeatures:
+    """Adds frozen T5 features ``hint_t5`` / ``hint_t5_mask`` to batches (backbone ``t5``).
+
+    Every sentence any augmentation can produce is encoded once (770 of them) through the
+    on-disk feature cache, then looked up by ``hint_sentence_ids``.
+    """
+
+    def __init__(self, config, cache_root: Path):
+        from mambaplace_jax.text.feature_cache import T5FeatureCache
+
+        t = config.model.text
+        if not t.t5_dir:
+            raise UserError("model.text.backbone=t5 needs --config.model.text.t5_dir=DIR, a local "
+                            "Hugging Face T5 directory (e.g. t5-large: config.json, "
+                            "model.safetensors, tokenizer files)")
+        cache = T5FeatureCache(cache_root / "t5-features", t.t5_dir, t.t5_max_len)
+        self.features, mask = cache.encode_all(text.all_hint_sentences())
+        self.mask = mask.astype(bool)
+
+    def __call__(self, batch: dict) -> dict:
+        ids = batch["hint_sentence_ids"]
+        return {**batch, "hint_t5": self.features[ids].astype(np.float32),
+                "hint_t5_mask": self.mask[ids]}
+
+
+def make_iterator(stage: str, data: SplitData, config, tokenizer, *, train: bool, batch_size: int,
+                  seed: int) -> batching.BatchIterator:
+    tc = getattr(config.train, stage)
+    kind = {"pointnet": "objects", "coarse": "coarse", "fine": "fine"}[stage]
+    kw: dict[str, Any] = dict(seed=seed, shuffle=train, augment=train, drop_last=train,
+                              num_points=config.data.num_points,
+                              reference_pad_objects=config.model.reference_quirks and stage == "fine")
+    if kind != "objects":
+        kw.update(tokenizer=tokenizer, max_tokens=config.data.token_len,
+                  max_objects=(config.data.max_objects_coarse if kind == "coarse"
+                               else config.data.max_objects_fine))
+    if train and kind == "coarse":
+        kw.update(shuffle_hints=tc.shuffle_hints, flip=tc.flip_poses)
+    if train and kind == "fine":
+        kw.update(pmc_prob=tc.pmc_prob, pmc_threshold=tc.pmc_threshold,
+                  count_threshold=tc.pmc_count_threshold, fine_order="matched_first")
+    return batching.BatchIterator(data, kind, batch_size, **kw)
+
+
+# ----------------------------------------------------------------------------- model + state
+
+def make_stage(stage: str, config) -> steps.Stage:
+    if stage == "pointnet":
+        return steps.Stage("pointnet", steps.pointnet_loss)
+    if stage == "coarse":
+        return steps.Stage("coarse", steps.make_coarse_loss(config.train.coarse.temperature))
+    return steps.Stage("fine", steps.make_fine_loss(config.train.fine.offset_weight))
+
+
+def build_stage_model(config, stage: str, vocab_size: int) -> nnx.Module:
+    cfg = ModelConfig.from_config(config.model, vocab_size=vocab_size)
+    return build_model(cfg, stage, rngs=nnx.Rngs(config.seed))
+
+
+def make_tx(stage_config, params) -> optax.GradientTransformation:
+    """Adam with the learning rate as state, so the loop can set the epoch's rate."""
+    make = (lambda learning_rate: steps.make_optimizer(learning_rate, stage_config.weight_decay,
+                                                       params)) if "weight_decay" in stage_config \
+        else optax.adam
+    return optax.inject_hyperparams(make)(learning_rate=stage_config.learning_rate)
+
+
+def epoch_learning_rate(stage: str, tc, epoch: int) -> float:
+    """The reference schedules: coarse StepLR per epoch; fine 1e-5 warm-up, then ExponentialLR."""
+    if stage == "coarse":
+        return tc.learning_rate * tc.lr_gamma ** (epoch // max(tc.lr_step, 1))
+    if stage == "fine":
+        if epoch < tc.warmup_epochs:
+            return tc.warmup_learning_rate
+        return tc.learning_rate * tc.lr_gamma ** (epoch - tc.warmup_epochs)
+    return tc.learning_rate
+
+
+def set_learning_rate(opt_state, lr: float):
+    opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
+    return opt_state
+
+
+def load_pointnet_into(model: nnx.Module, pointnet_workdir: str, config, *, log=print) -> None:
+    """Initialize ``model.object_encoder.pointnet`` from a ``--stage pointnet`` work dir."""
+    if getattr(model.object_encoder, "pointnet", None) is None:
+        raise UserError("train.pointnet_checkpoint is set but this model has no PointNet++ "
+                        "(model.class_embed is on or 'class' is not an object feature); "
+                        "set --config.model.class_embed=false")
+    ckdir = Path(pointnet_workdir) / "checkpoints" / "pointnet"
+    ck = Checkpointer(str(ckdir), best_metric=BEST_METRIC["pointnet"][0],
+                      best_mode=BEST_METRIC["pointnet"][1])
+    step = ck.best_step()
+    if step is None:
+        raise UserError(f"train.pointnet_checkpoint={pointnet_workdir}: no PointNet checkpoint in "
+                        f"{ckdir}; run `python train.py --stage pointnet --workdir {pointnet_workdir}`")
+    meta = ck.restore_meta(step)
+    pn_model = build_stage_model(config, "pointnet", 1)
+    g, p, r = steps.split_model(pn_model)
+    tx = make_tx(config.train.pointnet, p)
+    abstract = steps.TrainState(step=jnp.zeros((), jnp.int32), params=p, rest=r,
+                                opt_state=tx.init(p))
+    restored, _ = ck.restore(step, abstract)
+    nnx.update(model.object_encoder.pointnet, restored.params, restored.rest)
+    log(f"PointNet++ initialized from {ckdir} step {step} "
+        f"(val class acc {meta.get('metrics', {}).get('val_class_acc', float('nan')):.3f})")
+    ck.close()
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+def validate(stage: str, graphdef, state, val: SplitData, config, tokenizer,
+             features: Optional[HintFeatures]) -> dict[str, float]:
+    """The stage's validation metrics (names prefixed ``val_``)."""
+    if stage == "coarse":
+        enc = embed.Encoder(graphdef, state.params, state.rest)
+        res = embed.evaluate_retrieval(enc, val, config, tokenizer, features=features)
+        return {f"val_r{k}": v for k, v in res["retrieval_recall"].items()}
+    it = make_iterator(stage, val, config, tokenizer, train=False,
+                       batch_size=config.eval.batch_size, seed=config.seed)
+    eval_step = jax.jit(steps.make_eval_step(graphdef, make_stage(stage, config)))
+    sums: dict[str, float] = {}
+    count = 0
+    emesh = data_mesh(config.eval.batch_size)
+    for _ in range(it.batches_per_epoch):
+        batch = next(it)
+        n = int(batch["valid"].sum())
+        if features is not None:
+            batch = features(batch)
+        m = eval_step(state, shard_batch(batch, emesh))
+        for k, v in m.items():
+            sums[k] = sums.get(k, 0.0) + float(v) * n
+        count += n
+    return {f"val_{k}": v / max(count, 1) for k, v in sums.items()}
+
+
+# ----------------------------------------------------------------------------- the job
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: str, *,
+                       resume: bool = False, log=print) -> dict[str, float]:
+    """Train one stage; returns the final validation metrics."""
+    if stage not in STAGES:
+        raise UserError(f"--stage must be one of {STAGES}")
+    workdir = Path(workdir).absolute()
+    try:
+        workdir.mkdir(parents=True, exist_ok=True)
+        probe = workdir / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"work dir {workdir} is not writable ({e.strerror}); choose another "
+                        "--workdir") from None
+    ckdir = workdir / "checkpoints" / stage
+    metric_name, mode = BEST_METRIC[stage]
+    if ckdir.exists() and any(ckdir.iterdir()) and not resume:
+        raise UserError(f"{ckdir} already holds a {stage} run; pass --resume to continue it or "
+                        "choose another --workdir")
+    _check_family(workdir, config)
+
+    data_dir = resolve_data_dir(config, log=log)
+    dataset = store.load_dataset(data_dir)
+    train_data, val_data = SplitData(dataset, "train"), SplitData(dataset, "val")
+    tokenizer = load_tokenizer(workdir, train_data)
+    features = (HintFeatures(config, default_cache_dir(config))
+                if config.model.text.backbone == "t5" and stage != "pointnet" else None)
+    (workdir / "config.json").write_text(config.to_json_best_effort(indent=1, sort_keys=True))
+
+    tc = getattr(config.train, stage)
+    it = make_iterator(stage, train_data, config, tokenizer, train=True,
+                       batch_size=tc.batch_size, seed=config.seed)
+    model = build_stage_model(config, stage, tokenizer.vocab_size)
+    if stage != "pointnet" and config.train.pointnet_checkpoint:
+        load_pointnet_into(model, config.train.pointnet_checkpoint, config, log=log)
+    elif stage != "pointnet":
+        log("PointNet++ starts from scratch (no train.pointnet_checkpoint given)")
+    graphdef, params, rest = steps.split_model(model)
+    del model
+    tx = make_tx(tc, params)
+    state = steps.TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
+                             opt_state=tx.init(params))
+    ck = Checkpointer(str(ckdir), keep=config.train.keep_checkpoints, best_metric=metric_name,
+                      best_mode=mode)
+    if resume and ck.latest_step() is not None:
+        state, meta = ck.restore(ck.latest_step(), state)
+        it.restore(meta["iterator"])
+        log(f"resumed {stage} from {ckdir} step {int(state.step)}")
+    elif resume:
+        log(f"--resume: no checkpoint in {ckdir} yet, starting from scratch")
+
+    mesh = data_mesh(tc.batch_size)
+    state = replicate(state, mesh)
+    rng = jax.random.PRNGKey(config.seed)
+    train_step = jax.jit(steps.make_train_step(graphdef, tx, make_stage(stage, config)),
+                         donate_argnums=0)
+    total = it.batches_per_epoch * tc.epochs
+    if config.train.max_steps > 0:
+        total = min(total, config.train.max_steps)
+    warmup_steps = it.batches_per_epoch * tc.get("warmup_epochs", 0)
+    metrics_log = MetricsLog(workdir)
+    source = batching.Prefetch(it, depth=config.data.prefetch) if config.data.prefetch else it
+    log(f"training {config.model.family} {stage} on {data_dir} -> {workdir} "
+        f"({total} steps, batch {tc.batch_size}, {mesh.devices.size} device(s))")
+    val_metrics: dict[str, float] = {}
+    step = int(state.step)
+    bar = tqdm(total=total, initial=step, desc=f"{stage}", unit="step", dynamic_ncols=True,
+               disable=None)
+    t_last, n_last = time.perf_counter(), 0
+    try:
+        while step < total:
+            epoch = step // it.batches_per_epoch
+            if warmup_steps and step == warmup_steps:
+                state = state.replace(opt_state=replicate(tx.init(state.params), mesh))
+            state = state.replace(opt_state=set_learning_rate(
+                state.opt_state, epoch_learning_rate(stage, tc, epoch)))
+            batch = next(source)
+            if features is not None:
+                batch = features(batch)
+            # The state is donated: a non-finite loss stops before anything is saved, so the
+            # checkpoints on disk stay the last good ones.
+            state, metrics = train_step(state, shard_batch(batch, mesh), rng)
+            step += 1
+            loss = float(metrics["loss"])
+            if not math.isfinite(loss):
+                raise TrainingError(f"non-finite loss ({loss}) at {stage} step {step}; stopped. "
+                                    f"The last good checkpoint is kept in {ckdir}; lower "
+                                    f"--config.train.{stage}.learning_rate and --resume")
+            n_last += int(batch["valid"].sum())
+            if step % config.train.log_every == 0 or step == total:
+                dt = time.perf_counter() - t_last
+                row = {"step": step, "stage": stage, "epoch": epoch,
+                       "lr": float(state.opt_state.hyperparams["learning_rate"]),
+                       "samples_per_s": n_last / max(dt, 1e-9),
+                       **{k: float(v) for k, v in metrics.items()}}
+                metrics_log.write(row)
+                bar.set_postfix(loss=f"{loss:.4f}", sps=f"{row['samples_per_s']:.0f}")
+                t_last, n_last = time.perf_counter(), 0
+            bar.update(1)
+            end_of_epoch = step % it.batches_per_epoch == 0 or step == total
+            if end_of_epoch:
+                val_metrics = validate(stage, graphdef, state, val_data, config, tokenizer,
+                                       features)
+                metrics_log.write({"step": step, "stage": stage, "split": "val", "epoch": epoch,
+                                   **val_metrics})
+                log(f"{stage} epoch {epoch + 1}: " + ", ".join(
+                    f"{k}={v:.4f}" for k, v in sorted(val_metrics.items())))
+            if end_of_epoch or step % tc.checkpoint_every == 0:
+                ck.save(step, state, _meta(source, stage, config, val_metrics if end_of_epoch
+                                           else None),
+                        metrics=val_metrics if end_of_epoch else None)
+        best = ck.best_step()
+    finally:
+        bar.close()
+        if source is not it:
+            source.close()
+        metrics_log.close()
+        ck.close()
+    plot_curves(metrics_log.rows(), workdir / f"curves_{stage}.png", stage=stage)
+    log(f"done: {stage} -> {workdir} (best checkpoint: step {best})")
+    return val_metrics
+
+
+def _meta(source, stage, config, metrics) -> dict:
+    return {"iterator": source.state(), "stage": stage, "family": config.model.family,
+            "config": json.loads(config.to_json_best_effort()), "metrics": metrics or {}}
+
+
+def _check_family(workdir: Path, config) -> None:
+    """A work dir holds one model family; mixing them would load incompatible checkpoints."""
+    path = workdir / "config.json"
+    if path.exists():
+        old = json.loads(path.read_text()).get("model", {}).get("family")
+        if old and old != config.model.family:
+            raise UserError(f"work dir {workdir} holds a {old!r} model, not {config.model.family!r}; "
+                            "choose another --workdir")

@@ -1,0 +1,174 @@
+"""Training: the jitted step compiles once, data parallelism changes nothing, runs resume exactly."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mambaplace_jax import config as cfg
+from mambaplace_jax.data import store
+from mambaplace_jax.data.split_view import SplitData
+from mambaplace_jax.train import loop, steps
+from mambaplace_jax.train.checkpointing import Checkpointer
+from mambaplace_jax.train.sharding import replicate, shard_batch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _tiny(**overrides):
+    c = cfg.load_config_file(str(REPO / "configs/tiny.py"))
+    return cfg.apply_overrides(c, [f"{k}={v}" for k, v in overrides.items()])
+
+
+def _setup(tiny_city, tmp_path, stage="coarse", family="mambaplace"):
+    config = cfg.base_config(family, "tiny")
+    config.data.dir = str(tiny_city)
+    train = SplitData(store.load_dataset(tiny_city), "train")
+    tok = loop.load_tokenizer(tmp_path, train)
+    it = loop.make_iterator(stage, train, config, tok, train=True,
+                            batch_size=getattr(config.train, stage).batch_size, seed=0)
+    model = loop.build_stage_model(config, stage, tok.vocab_size)
+    graphdef, params, rest = steps.split_model(model)
+    tx = loop.make_tx(getattr(config.train, stage), params)
+    state = steps.TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
+                             opt_state=tx.init(params))
+    return config, it, graphdef, tx, state
+
+
+@pytest.mark.parametrize("stage", ["coarse", "fine", "pointnet"])
+def test_train_step_compiles_once_and_learns_shapes(tiny_city, tmp_path, stage):
+    config, it, graphdef, tx, state = _setup(tiny_city, tmp_path, stage)
+    chex.clear_trace_counter()
+    step_fn = chex.assert_max_traces(n=1)(
+        steps.make_train_step(graphdef, tx, loop.make_stage(stage, config)))
+    train_step = jax.jit(step_fn, donate_argnums=0)
+    rng = jax.random.PRNGKey(0)
+    losses = []
+    for _ in range(3):
+        state, m = train_step(state, next(it), rng)
+        losses.append(float(m["loss"]))
+    assert int(state.step) == 3 and all(np.isfinite(losses))
+
+
+def test_two_devices_give_the_same_losses(tiny_city, tmp_path):
+    assert len(jax.local_devices()) >= 2, "conftest forces 2 host devices"
+    config, it, graphdef, tx, state0 = _setup(tiny_city, tmp_path)
+    batches = [next(it) for _ in range(3)]
+    results = []
+    for n in (1, 2):
+        mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n]), ("data",))
+        state = replicate(jax.tree.map(jnp.copy, state0), mesh)
+        step = jax.jit(steps.make_train_step(graphdef, tx, loop.make_stage("coarse", config)))
+        out = []
+        for b in batches:
+            state, m = step(state, shard_batch(b, mesh), jax.random.PRNGKey(0))
+            out.append(float(m["loss"]))
+        results.append(out)
+    np.testing.assert_allclose(results[0], results[1], rtol=1e-5, atol=1e-5)
+
+
+def _train_cmd(workdir, data, *extra):
+    return [sys.executable, str(REPO / "train.py"), "--stage", "coarse", "--config",
+            str(REPO / "configs/tiny.py"), "--workdir", str(workdir), "--data", str(data),
+            "--config.train.coarse.checkpoint_every=2", "--config.train.coarse.epochs=2",
+            "--config.data.prefetch=0", *extra]
+
+
+def _final_params(workdir):
+    ck = Checkpointer(str(Path(workdir) / "checkpoints" / "coarse"))
+    step = ck.latest_step()
+    path = Path(workdir) / "checkpoints" / "coarse" / str(step) / "state"
+    import orbax.checkpoint as ocp
+
+    tree = ocp.StandardCheckpointer().restore(path)
+    return step, jax.tree.leaves(tree["params"])
+
+
+def test_sigkilled_run_resumes_to_identical_parameters(tiny_city, tmp_path):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": ""}
+    full = tmp_path / "full"
+    subprocess.run(_train_cmd(full, tiny_city), check=True, env=env, capture_output=True)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_train_cmd(killed, tiny_city), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    ckdir = killed / "checkpoints" / "coarse"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (ckdir.exists() and any(
+            p.name.isdigit() for p in ckdir.iterdir())):
+        time.sleep(0.05)
+    time.sleep(0.3)  # somewhere in the middle of the run, possibly mid-save
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    r = subprocess.run(_train_cmd(killed, tiny_city, "--resume"), env=env, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    step_a, a = _final_params(full)
+    step_b, b = _final_params(killed)
+    assert step_a == step_b
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    rows = [json.loads(line) for line in (killed / "metrics.jsonl").read_text().splitlines()]
+    assert {"step", "stage", "loss"} <= set(rows[0])
+
+
+def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tiny_city, tmp_path, monkeypatch):
+    config = _tiny(**{"train.coarse.checkpoint_every": 2, "data.prefetch": 0})
+    config.data.dir = str(tiny_city)
+    real = loop.make_iterator
+
+    class Poisoned:
+        """The 4th training batch carries a NaN, as corrupt data would."""
+
+        def __init__(self, it):
+            self.it, self.n = it, 0
+
+        def __getattr__(self, name):
+            return getattr(self.it, name)
+
+        def __next__(self):
+            batch, self.n = next(self.it), self.n + 1
+            if self.n == 4:
+                batch = {**batch, "object_center": batch["object_center"] * np.nan}
+            return batch
+
+    monkeypatch.setattr(loop, "make_iterator",
+                        lambda *a, train, **k: Poisoned(real(*a, train=train, **k)) if train
+                        else real(*a, train=train, **k))
+    with pytest.raises(loop.TrainingError, match="non-finite loss .* step 4"):
+        loop.train_and_evaluate(config, str(tmp_path / "w"), "coarse")
+    assert Checkpointer(str(tmp_path / "w" / "checkpoints" / "coarse")).steps() == [2]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--data", "/nonexistent/city"], "not a dataset directory"),
+    (["--config.train.coarse.nope=1"], "does not exist"),
+    (["--config", "configs/missing.py"], "not found"),
+])
+def test_bad_input_is_one_line_exit_2(tmp_path, args, message):
+    r = subprocess.run([sys.executable, str(REPO / "train.py"), "--stage", "coarse",
+                        "--workdir", str(tmp_path / "w"), *args], capture_output=True, text=True,
+                       cwd=REPO, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_work_dir_of_another_family_is_refused(tiny_city, tmp_path):
+    config = _tiny(**{"train.max_steps": 1, "data.prefetch": 0})
+    config.data.dir = str(tiny_city)
+    loop.train_and_evaluate(config, str(tmp_path / "w"), "coarse")
+    other = cfg.base_config("text2loc", "tiny")
+    other.data.dir = str(tiny_city)
+    with pytest.raises(loop.UserError, match="holds a 'mambaplace' model"):
+        loop.train_and_evaluate(other, str(tmp_path / "w"), "fine")
+    with pytest.raises(loop.UserError, match="--resume"):
+        loop.train_and_evaluate(config, str(tmp_path / "w"), "coarse")
