@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("coarse")
     s.add_argument("fine")
     s.add_argument("--out", required=True, help="work dir to write")
+    s.add_argument("--t5-dir", default="",
+                   help="local Hugging Face T5 directory (t5-large for the released files); the "
+                        "checkpoints hold no T5, and evaluate/localize need it")
     s.set_defaults(run=_call("mambaplace_jax.convert.text2loc:cli_convert_text2loc"))
     return p
 

@@ -1,0 +1,336 @@
+"""``mambaplace convert-text2loc coarse.pth fine.pth --out W``: the released Text2Loc weights as a
+work dir that ``mambaplace evaluate --workdir W`` and ``mambaplace localize`` load.
+
+The released files are plain ``OrderedDict`` state dicts without T5 (reference C.1, E.2, E.3).
+Sizes are read off the tensors (``infer_sizes``); what the weights cannot tell is taken from the
+reference's training defaults (reference B.2, B.4, B.5): 4 attention heads everywhere, all four
+object features, 28 object slots. The config is ``base_config("text2loc", "paper")`` with those
+sizes, the ``t5`` text backbone (T5 width = the ``intra_module`` width), ``class_embed=False``
+(PointNet++ class features) and ``reference_quirks=True`` (the checkpoints were trained without
+padding masks). Each file is loaded strictly through the family's name tables
+(``models.conversion_kwargs``): every source key is used or explicitly ignored, every target is
+filled, every shape checked.
+
+Work-dir layout written (``train.loop``'s)::
+
+    config.json, tokenizer.json
+    checkpoints/coarse/0, checkpoints/fine/0   TrainState (step 0, fresh optimizer state) + meta
+
+It is built in a temporary directory next to ``--out`` and renamed into place, so a failed
+conversion leaves nothing behind. T5 itself is not in the checkpoints: evaluation needs a local
+Hugging Face T5 directory (``--t5-dir``, t5-large for the released files), stored as
+``model.text.t5_dir``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import ml_collections
+
+from mambaplace_jax.cli import UserError
+from mambaplace_jax.config import base_config
+from mambaplace_jax.convert.torch_state import (ConversionError, Match, load_torch_state,
+                                                match_torch_state, state_dict_from_file)
+from mambaplace_jax.data import text
+from mambaplace_jax.models import ModelConfig, conversion_kwargs
+from mambaplace_jax.train import loop, steps
+from mambaplace_jax.train.checkpointing import Checkpointer
+
+STAGES = ("coarse", "fine")
+# Attention heads leave no trace in the weights (in_proj is [3d, d] for any head count); the
+# reference trains every layer with 4 (args.py defaults, reference B.2 / B.4 / B.5).
+REFERENCE_HEADS = 4
+# Keys that only one stage's checkpoint has: used to recognise swapped files.
+_STAGE_MARKERS = {"coarse": ("obj_inter_module.", "language_encoder.inter_module."),
+                  "fine": ("cross_hints.", "cross_objects.", "mlp_offsets.")}
+
+
+# ----------------------------------------------------------------------------- size inference
+
+def _shape(sd: Mapping[str, Any], key: str) -> tuple[int, ...] | None:
+    return tuple(sd[key].shape) if key in sd else None
+
+
+def _count(sd: Mapping[str, Any], prefix: str) -> int | None:
+    """Number of ``<prefix>.<i>.*`` entries of an ``nn.ModuleList`` (None: none present)."""
+    pat = re.compile(re.escape(prefix) + r"\.(\d+)\.")
+    idx = {int(m.group(1)) for k in sd if (m := pat.match(k))}
+    return max(idx) + 1 if idx else None
+
+
+def infer_sizes(sd: Mapping[str, Any], stage: str) -> dict[str, int]:
+    """What the tensors of a Text2Loc ``stage`` state dict say about the model's sizes.
+
+    Args:
+      sd: torch key -> array (anything with ``.shape``).
+      stage: "coarse" or "fine".
+
+    Returns:
+      Only the sizes that could be read (a key that is absent leaves its size out, so the strict
+      loader later names the missing keys instead of a guess failing here): ``embed_dim``,
+      ``word_dim`` (T5 width), ``intra_layers``, ``num_classes``, ``num_colors``; coarse:
+      ``inter_layers``, ``cell_layers``, ``cell_ff_dim``; fine: ``decoder_layers``, ``fine_ff_dim``.
+
+    Raises:
+      UserError: the object merge MLP does not take all four reference features.
+    """
+    out: dict[str, int] = {}
+    merge = _shape(sd, "object_encoder.mlp_merge.0.0.weight")  # [D, n_features * D]
+    if merge is not None and len(merge) == 2:
+        d, n_in = merge
+        if n_in != 4 * d:
+            raise UserError(
+                f"object_encoder.mlp_merge takes {n_in} = {n_in / d:g} x {d} inputs; only the "
+                "reference's four object features (class color position num) can be converted")
+        out["embed_dim"] = d
+    intra = _shape(sd, "language_encoder.intra_module.0.self_attn.in_proj_weight")  # [3W, W]
+    if intra is not None and len(intra) == 2:
+        out["word_dim"] = intra[1]
+    if (n := _count(sd, "language_encoder.intra_module")) is not None:
+        out["intra_layers"] = n
+    for name, key in (("num_classes", "class_classifier"), ("num_colors", "color_classifier")):
+        if (s := _shape(sd, f"object_encoder.pointnet.{key}.weight")) is not None:
+            out[name] = s[0]
+    if stage == "coarse":
+        if (n := _count(sd, "language_encoder.inter_module")) is not None:
+            out["inter_layers"] = n
+        if (n := _count(sd, "obj_inter_module")) is not None:
+            out["cell_layers"] = n
+        if (s := _shape(sd, "obj_inter_module.0.linear1.weight")) is not None:
+            out["cell_ff_dim"] = s[0]
+    else:
+        if (n := _count(sd, "cross_objects")) is not None:
+            out["decoder_layers"] = n
+        if (s := _shape(sd, "cross_objects.0.linear1.weight")) is not None:
+            out["fine_ff_dim"] = s[0]
+    return out
+
+
+def stage_config(sizes: dict[str, int], stage: str, t5_dir: str = "") -> ml_collections.ConfigDict:
+    """``base_config("text2loc", "paper")`` with the inferred ``sizes`` of one stage's file."""
+    c = base_config("text2loc", "paper")
+    m = c.model
+    m.reference_quirks = True  # trained with the unmasked reference (zero slots, pad tokens)
+    m.class_embed = False  # PointNet++ class features, the reference default
+    m.object_features = ("class", "color", "position", "num")
+    m.text.backbone = "t5"
+    m.text.t5_dir = t5_dir
+    m.text.intra_heads = m.text.inter_heads = m.cell.heads = m.fine.heads = REFERENCE_HEADS
+    embed = "coarse_embed_dim" if stage == "coarse" else "fine_embed_dim"
+    for key, (section, name) in {
+        "embed_dim": (m, embed), "word_dim": (m.text, "word_dim"),
+        "intra_layers": (m.text, "intra_layers"), "num_classes": (m, "num_classes"),
+        "num_colors": (m, "num_colors"), "inter_layers": (m.text, "inter_layers"),
+        "cell_layers": (m.cell, "transformer_layers"), "cell_ff_dim": (m.cell, "ff_dim"),
+        "decoder_layers": (m.fine, "decoder_layers"), "fine_ff_dim": (m.fine, "ff_dim"),
+    }.items():
+        # num_classes / num_colors are not in the base schema: added only when not the default.
+        if key in sizes and (name in section or sizes[key] != getattr(ModelConfig, name)):
+            section[name] = sizes[key]
+    return c
+
+
+# ----------------------------------------------------------------------------- strict conversion
+
+def _group(keys: list[str], limit: int = 8) -> str:
+    """Keys collapsed to ``a.b.*`` groups (a single key stays whole), at most ``limit`` shown."""
+    groups: dict[str, list[str]] = {}
+    for k in keys:
+        parts = k.split(".")
+        groups.setdefault(".".join(parts[:2]) + ".*" if len(parts) > 2 else k, []).append(k)
+    names = [g if len(v) > 1 else v[0] for g, v in groups.items()]
+    shown = ", ".join(names[:limit])
+    return shown + (f", ... (+{len(names) - limit} more groups)" if len(names) > limit else "")
+
+
+def _source_names(keys: list[str], rename) -> list[str]:
+    """Table keys back in the checkpoint's own naming, for literal prefix renames (``^a\\.b``)."""
+    inverse = []
+    for pat, rep in rename:
+        lit = re.fullmatch(r"\^((?:[^\\\[\](){}.*+?|$^]|\\.)*)", pat)
+        if lit and "\\" not in rep:
+            inverse.append((rep, re.sub(r"\\(.)", r"\1", lit.group(1))))
+    out = []
+    for k in keys:
+        for rep, orig in inverse:
+            if k.startswith(rep):
+                k = orig + k[len(rep):]
+                break
+        out.append(k)
+    return out
+
+
+def _mismatch_message(path: str, stage: str, m: Match, sd: Mapping[str, Any], rename) -> str:
+    parts = []
+    if m.missing:
+        missing = _source_names(m.missing, rename)
+        parts.append(f"missing keys ({len(missing)}): {_group(missing)}")
+    if m.unused:
+        parts.append(f"unexpected keys ({len(m.unused)}): {_group(m.unused)}")
+    if m.mismatched:
+        shown = "; ".join(f"{k} {src} vs {want}" for k, src, _, want in m.mismatched[:4])
+        more = f"; ... (+{len(m.mismatched) - 4} more)" if len(m.mismatched) > 4 else ""
+        parts.append(f"shape mismatches ({len(m.mismatched)}): {shown}{more}")
+    other = "fine" if stage == "coarse" else "coarse"
+    hint = ""
+    if any(k.startswith(_STAGE_MARKERS[other]) for k in sd):
+        hint = f" (it looks like a {other} checkpoint: pass coarse.pth first, then fine.pth)"
+    return f"{path} is not a Text2Loc {stage} checkpoint{hint}: " + "; ".join(parts)
+
+
+def convert_stage(path: str, stage: str, t5_dir: str = ""):
+    """Read one ``.pth`` and load it strictly into a freshly built model of its inferred config.
+
+    Returns:
+      (config, model, sizes, match): the stage config, the NNX model holding the weights, the
+      inferred sizes and the ``Match`` (for the summary: converted and ignored keys).
+
+    Raises:
+      UserError: the file is missing or unreadable, or does not fit a Text2Loc ``stage`` model.
+    """
+    if not os.path.isfile(path):
+        raise UserError(f"{path}: no such file (the released Text2Loc {stage}.pth)")
+    try:
+        sd = state_dict_from_file(path)
+    except ConversionError as e:
+        raise UserError(" ".join(str(e).split())) from None
+    sizes = infer_sizes(sd, stage)
+    config = stage_config(sizes, stage, t5_dir)
+    try:
+        cfg = ModelConfig.from_config(config.model)
+    except ValueError as e:  # e.g. --t5-dir's d_model differs from the checkpoint's T5 width
+        raise UserError(f"{path}: {' '.join(str(e).split())}") from None
+    model = loop.build_stage_model(config, stage, vocab_size=1)
+    kwargs = conversion_kwargs(cfg, stage)
+    m = match_torch_state(model, sd, **kwargs)
+    if m.missing or m.unused or m.mismatched:
+        raise UserError(_mismatch_message(path, stage, m, sd, kwargs["rename"]))
+    load_torch_state(model, sd, **kwargs)  # strict; cannot fail after the match above
+    return config, model, sizes, m
+
+
+# ----------------------------------------------------------------------------- the work dir
+
+def _check_out(out: Path) -> None:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        what = ("holds checkpoints" if (out / "checkpoints").exists() else
+                "is not empty" if out.is_dir() else "is a file")
+        raise UserError(f"--out {out} {what}; refusing to overwrite it, choose a new --out")
+
+
+def _check_t5_dir(t5_dir: str) -> str:
+    if not t5_dir:
+        return ""
+    p = Path(t5_dir).absolute()
+    if not (p / "config.json").is_file():
+        raise UserError(f"--t5-dir {t5_dir} is not a Hugging Face T5 directory (no config.json); "
+                        "give a local t5-large download (config.json, model.safetensors, "
+                        "tokenizer files)")
+    return str(p)
+
+
+def _save_stage(root: Path, stage: str, config, model, source: str) -> None:
+    graphdef, params, rest = steps.split_model(model)
+    tx = loop.make_tx(getattr(config.train, stage), params)
+    state = steps.TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
+                             opt_state=tx.init(params))
+    metric, mode = loop.BEST_METRIC[stage]
+    ck = Checkpointer(str(root / "checkpoints" / stage), best_metric=metric, best_mode=mode)
+    try:
+        ck.save(0, state, {
+            "iterator": {"epoch": 0, "batch": 0}, "stage": stage, "family": "text2loc",
+            "config": json.loads(config.to_json_best_effort()), "metrics": {},
+            "source": str(Path(source).absolute()), "converted_from": "text2loc"})
+    finally:
+        ck.close()
+
+
+def convert_text2loc(coarse: str, fine: str, out: str, *, t5_dir: str = "", log=print) -> Path:
+    """Convert the two released Text2Loc checkpoints into the work dir ``out``.
+
+    Args:
+      coarse, fine: the ``.pth`` files (``CellRetrievalNetwork`` / ``CrossMatch`` state dicts).
+      out: the work dir to create (must not exist, or be empty).
+      t5_dir: local Hugging Face T5 directory stored as ``model.text.t5_dir`` (may be empty).
+      log: where the summary goes.
+
+    Returns:
+      The absolute work-dir path.
+
+    Raises:
+      UserError: see ``convert_stage``; ``out`` not empty; the two files disagree on the T5 width.
+    """
+    out_path = Path(out).absolute()
+    _check_out(out_path)
+    t5_dir = _check_t5_dir(t5_dir)
+    results = {stage: convert_stage(path, stage, t5_dir)
+               for stage, path in (("coarse", coarse), ("fine", fine))}
+    widths = {s: r[0].model.text.word_dim for s, r in results.items()}
+    if widths["coarse"] != widths["fine"]:
+        raise UserError(f"the coarse ({widths['coarse']}) and fine ({widths['fine']}) checkpoints "
+                        "were trained on T5 encoders of different widths; one --t5-dir cannot "
+                        "serve both")
+
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_path.name}.converting-", dir=out_path.parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        tmp.chmod(0o777 & ~umask)  # mkdtemp makes it private; the work dir is an ordinary one
+        coarse_config = results["coarse"][0]
+        # config.json: the coarse stage's (evaluate reads data / eval settings from it); each
+        # checkpoint's meta holds its own stage's config, from which loaders rebuild the model.
+        (tmp / "config.json").write_text(coarse_config.to_json_best_effort(indent=1,
+                                                                         sort_keys=True))
+        # The t5 backbone does not use a word vocabulary, but work-dir loaders expect one.
+        (tmp / "tokenizer.json").write_text(
+            text.WordTokenizer.build(text.all_hint_sentences()).to_json())
+        for stage, path in (("coarse", coarse), ("fine", fine)):
+            _save_stage(tmp, stage, results[stage][0], results[stage][1], path)
+        _check_out(out_path)  # nobody created it meanwhile
+        if out_path.exists():
+            out_path.rmdir()  # empty (checked): rename needs the name free
+        os.replace(tmp, out_path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _summary(results, {"coarse": coarse, "fine": fine}, out_path, t5_dir, log)
+    return out_path
+
+
+def _summary(results, paths, out: Path, t5_dir: str, log) -> None:
+    log(f"converted Text2Loc checkpoints -> {out}")
+    for stage, (config, _, sizes, m) in results.items():
+        extra = ({"inter layers": sizes.get("inter_layers"), "cell layers": sizes.get("cell_layers"),
+                  "cell ff": sizes.get("cell_ff_dim")} if stage == "coarse" else
+                 {"decoder layers": sizes.get("decoder_layers"), "ff": sizes.get("fine_ff_dim")})
+        shown = {"embed dim": sizes.get("embed_dim"), "T5 width": sizes.get("word_dim"),
+                 "intra layers": sizes.get("intra_layers"), **extra}
+        log(f"  {stage}: {paths[stage]}: " + ", ".join(f"{k} {v}" for k, v in shown.items()))
+        counters = [k for k in m.ignored if k.endswith(".num_batches_tracked")]
+        unused = [k for k in m.ignored if k not in counters]
+        log(f"    {len(m.matched)} tensors converted; ignored: {len(counters)} BatchNorm "
+            f"num_batches_tracked, {len(unused)} unused by the reference's forward"
+            + (f" ({_group(unused, limit=6)})" if unused else ""))
+    log(f"  not in the weights, set to the reference's: {REFERENCE_HEADS} attention heads, "
+        "object features class color position num, 28 object slots; reference_quirks=true")
+    if t5_dir:
+        log(f"  T5 features from --t5-dir {t5_dir}")
+    else:
+        log("  note: no --t5-dir given. The checkpoints hold no T5; evaluate/localize need one: "
+            "re-run with --t5-dir DIR (a local Hugging Face t5-large directory)")
+    log(f"  evaluate: mambaplace evaluate --workdir {out} --data DATASET_DIR")
+
+
+def cli_convert_text2loc(args) -> int:
+    convert_text2loc(args.coarse, args.fine, args.out, t5_dir=getattr(args, "t5_dir", ""))
+    return 0

@@ -1,0 +1,167 @@
+"""`mambaplace convert-text2loc`: tiny Text2Loc torch checkpoints -> a work dir that evaluate loads.
+
+The torch side is the independent re-statement of Text2Loc's ``CellRetrievalNetwork`` /
+``CrossMatch`` in ``test_models_parity`` (original state-dict key names). Its state dicts are saved
+as plain ``.pth`` files, converted through the CLI, loaded back with ``eval.workdir.load_workdir``
+and compared in eval mode on the same inputs (T5 features fed directly as ``hint_t5``), fp32 1e-4.
+Coarse and fine get different embedding widths so the size inference cannot mix them up.
+"""
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import jax  # noqa: E402
+from flax import nnx  # noqa: E402
+
+import test_models_parity as t2l  # noqa: E402  (the pure-torch Text2Loc re-statement)
+from mambaplace_jax import cli  # noqa: E402
+from mambaplace_jax.eval.workdir import load_workdir  # noqa: E402
+
+pytestmark = pytest.mark.torch
+
+D_COARSE, D_FINE = 24, 16  # T5 width is t2l.W (32), heads t2l.HEADS (4, the reference's)
+
+
+def _main(*argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli.main([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def released(tmp_path_factory):
+    """Random torch coarse / fine modules and their state dicts saved as .pth (no llm_model)."""
+    root = tmp_path_factory.mktemp("t2l")
+    torch.manual_seed(0)
+    coarse, fine = t2l.randomize(t2l.Coarse(D_COARSE), 1), t2l.randomize(t2l.Fine(D_FINE), 2)
+    paths = {}
+    for name, module in (("coarse", coarse), ("fine", fine)):
+        sd = {k: v for k, v in module.state_dict().items() if "llm_model" not in k}
+        paths[name] = root / f"{name}.pth"
+        torch.save(sd, paths[name])
+    return coarse, fine, paths
+
+
+@pytest.fixture(scope="module")
+def converted(released, tmp_path_factory):
+    _, _, paths = released
+    out = tmp_path_factory.mktemp("work") / "t2l"
+    rc, stdout, stderr = _main("convert-text2loc", paths["coarse"], paths["fine"], "--out", out)
+    assert rc == 0, stderr
+    return out, stdout
+
+
+def _run(model, method, batch):
+    graphdef, state = nnx.split(model)
+    return jax.jit(lambda s, b: getattr(nnx.merge(graphdef, s), method)(b))(state, batch)
+
+
+def test_work_dir_layout_config_and_summary(released, converted):
+    out, stdout = converted
+    _, _, paths = released
+    assert (out / "config.json").is_file() and (out / "tokenizer.json").is_file()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temp dir left
+    m = json.loads((out / "config.json").read_text())["model"]
+    assert (m["family"], m["reference_quirks"], m["class_embed"]) == ("text2loc", True, False)
+    assert (m["text"]["backbone"], m["text"]["word_dim"], m["text"]["t5_dir"]) == ("t5", t2l.W, "")
+    assert m["coarse_embed_dim"] == D_COARSE and m["cell"]["ff_dim"] == 2 * D_COARSE
+    wd = load_workdir(out)
+    assert wd.family == "text2loc" and wd.fine is not None
+    assert (wd.coarse.step, wd.fine.step) == (0, 0)
+    assert wd.fine.config.model.fine_embed_dim == D_FINE
+    assert wd.fine.config.model.fine.decoder_layers == 2
+    assert wd.fine.config.model.fine.ff_dim == 4 * D_FINE
+    assert wd.coarse.meta["source"] == str(paths["coarse"])
+    assert wd.fine.meta["source"] == str(paths["fine"])
+    n_coarse = sum(1 for k in released[0].state_dict() if not k.endswith("num_batches_tracked"))
+    assert f"{n_coarse - 2} tensors converted" in stdout  # minus class/color_embedding (unused)
+    n_counters = sum(1 for k in released[0].state_dict() if k.endswith("num_batches_tracked"))
+    assert f"ignored: {n_counters} BatchNorm num_batches_tracked, 2 unused" in stdout
+    assert "embed dim 24" in stdout and "embed dim 16" in stdout and "T5 width 32" in stdout
+    assert "--t5-dir" in stdout
+
+
+def test_converted_models_match_torch(released, converted):
+    coarse_ref, fine_ref, _ = released
+    wd = load_workdir(converted[0])
+    coarse = nnx.merge(wd.coarse.graphdef, wd.coarse.params, wd.coarse.rest)
+    fine = nnx.merge(wd.fine.graphdef, wd.fine.params, wd.fine.rest)
+
+    cells = t2l.cells_data([4, 2, 5], seed=3)
+    t5 = np.random.default_rng(4).normal(size=(3 * 6, 7, t2l.W)).astype(np.float32)
+    batch = t2l.batch_from(cells, 6, t5)
+    with torch.no_grad():
+        want_text = coarse_ref.encode_text(torch.tensor(t5), 3).numpy()
+        want_cells = coarse_ref.encode_objects(t2l.torch_cells(cells)).numpy()
+    np.testing.assert_allclose(_run(coarse, "encode_text", batch), want_text, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(_run(coarse, "encode_cells", batch), want_cells, rtol=1e-4,
+                               atol=1e-4)
+
+    cells = t2l.cells_data([5, 5, 5], seed=5)
+    t5 = np.random.default_rng(6).normal(size=(3 * 6, 6, t2l.W)).astype(np.float32)
+    batch = t2l.batch_from(cells, 5, t5)
+    batch["object_mask"] = batch["object_mask"].at[:, 4].set(False)  # a "pad" object (quirks)
+    with torch.no_grad():
+        want = fine_ref(t2l.torch_cells(cells), torch.tensor(t5)).numpy()
+    np.testing.assert_allclose(_run(fine, "__call__", batch), want, rtol=1e-4, atol=1e-4)
+
+
+def test_wrong_file_names_missing_and_unexpected_keys(released, tmp_path):
+    _, _, paths = released
+    out = tmp_path / "w"
+    rc, _, err = _main("convert-text2loc", paths["coarse"], paths["coarse"], "--out", out)
+    assert rc == 2
+    line = err.strip()
+    assert "\n" not in line
+    assert f"{paths['coarse']} is not a Text2Loc fine checkpoint" in line
+    assert "looks like a coarse checkpoint" in line
+    assert "missing keys" in line and "cross_hints.0.*" in line and "mlp_offsets" in line
+    assert "unexpected keys" in line and "obj_inter_module.0.*" in line
+    assert not out.exists() and list(tmp_path.iterdir()) == []  # nothing left behind
+
+    rc, _, err = _main("convert-text2loc", paths["fine"], paths["coarse"], "--out", out)
+    assert rc == 2 and f"{paths['fine']} is not a Text2Loc coarse checkpoint" in err
+    assert "looks like a fine checkpoint" in err
+    # Missing keys are named as the checkpoint names them (before the converter's renames).
+    assert "missing keys" in err and "obj_inter_module.0.*" in err and "cell_encoder" not in err
+    assert "unexpected keys" in err and "cross_objects.1.*" in err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_refuses_existing_work_dir_and_missing_file(released, converted, tmp_path):
+    _, _, paths = released
+    out = converted[0]
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    rc, _, err = _main("convert-text2loc", paths["coarse"], paths["fine"], "--out", out)
+    assert rc == 2 and "refusing to overwrite" in err and "checkpoints" in err
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+
+    rc, _, err = _main("convert-text2loc", tmp_path / "nope.pth", paths["fine"], "--out",
+                       tmp_path / "w")
+    assert rc == 2 and "nope.pth: no such file" in err
+    assert not (tmp_path / "w").exists()
+
+
+def test_t5_dir_width_checked_and_stored(released, tmp_path):
+    _, _, paths = released
+    t5 = tmp_path / "t5"
+    t5.mkdir()
+    (t5 / "config.json").write_text(json.dumps({"d_model": 2 * t2l.W}))
+    rc, _, err = _main("convert-text2loc", paths["coarse"], paths["fine"], "--out",
+                       tmp_path / "w1", "--t5-dir", t5)
+    assert rc == 2 and f"d_model={2 * t2l.W}" in err and not (tmp_path / "w1").exists()
+
+    (t5 / "config.json").write_text(json.dumps({"d_model": t2l.W}))
+    rc, stdout, err = _main("convert-text2loc", paths["coarse"], paths["fine"], "--out",
+                            tmp_path / "w2", "--t5-dir", t5)
+    assert rc == 0, err
+    wd = load_workdir(tmp_path / "w2")
+    assert wd.coarse.config.model.text.t5_dir == str(t5)
+    assert wd.fine.config.model.text.t5_dir == str(t5)
