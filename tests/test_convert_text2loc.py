@@ -165,3 +165,28 @@ def test_t5_dir_width_checked_and_stored(released, tmp_path):
     wd = load_workdir(tmp_path / "w2")
     assert wd.coarse.config.model.text.t5_dir == str(t5)
     assert wd.fine.config.model.text.t5_dir == str(t5)
+
+
+@pytest.mark.slow
+def test_evaluate_and_localize_run_on_a_converted_work_dir(tiny_city, tmp_path, monkeypatch):
+    """End to end with a tiny random HF-layout T5 (d_model 16): convert, evaluate, localize."""
+    import test_t5
+
+    monkeypatch.setenv("MAMBAPLACE_CACHE", str(tmp_path / "cache"))  # T5 feature cache
+    monkeypatch.setattr(t2l, "W", 16)  # the re-statement's T5 width, read at construction
+    test_t5._numpy_checkpoint(tmp_path / "t5")
+    torch.manual_seed(0)
+    for name, module in (("coarse", t2l.Coarse(D_COARSE)), ("fine", t2l.Fine(D_FINE))):
+        torch.save(t2l.randomize(module, 1).state_dict(), tmp_path / f"{name}.pth")
+    out = tmp_path / "w"
+    rc, _, err = _main("convert-text2loc", tmp_path / "coarse.pth", tmp_path / "fine.pth",
+                       "--out", out, "--t5-dir", tmp_path / "t5")
+    assert rc == 0, err
+    rc, stdout, err = _main("evaluate", "--workdir", out, "--data", tiny_city, "--json")
+    assert rc == 0, err
+    res = json.loads(stdout.strip().splitlines()[-1])
+    assert res["num_queries"] > 0 and set(res["localization_recall"]) == {"1", "5", "10"}
+    rc, stdout, err = _main("localize", "The pose is north of a gray pole.", "--workdir", out,
+                            "--map", tiny_city, "--json", "--top-k", "2")
+    assert rc == 0, err
+    assert len(json.loads(stdout.strip().splitlines()[-1])["results"]) == 2
