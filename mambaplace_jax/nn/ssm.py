@@ -36,7 +36,7 @@ def default_scan_mode(backend: str | None = None) -> str:
     """The scan mode used when ``mode=None``: ``"sequential"`` on CPU, ``"associative"`` elsewhere.
 
     Measured with ``benchmarks/scan_vs_attention.py`` (2-core CPU shared with other jobs, load
-    average 7-9, jax 0.10.2, fp32, B=8, D=256, N=16, L=8..2048; BENCHMARKS_scan.md): ``lax.scan``
+    average 7-9, jax 0.10.2, fp32, B=8, D=256, N=16, L=8..2048; BENCHMARKS.md): ``lax.scan``
     was faster than ``associative_scan`` in forward+backward at every L but L=8 (a tie; 2.2-4.4x
     from L=16 on), in forward at every L but L=16 (3-35x from L=32 on), compiled 1.9-7.4x faster
     (fwd+bwd) and needed 3-4x less memory (XLA fwd+bwd buffers 870 vs 3339 MiB at L=2048). No
