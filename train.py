@@ -26,6 +26,7 @@ def main(argv=None) -> int:
 
     from mambaplace_jax import config as cfg
     from mambaplace_jax.data.store import DataError
+    from mambaplace_jax.errors import UserError
     from mambaplace_jax.train import loop
 
     try:
@@ -36,7 +37,8 @@ def main(argv=None) -> int:
         workdir = args.workdir or f"runs/{config.model.family}-{config.size}"
         print(f"work dir: {workdir}", flush=True)
         loop.train_and_evaluate(config, workdir, args.stage, resume=args.resume)
-    except (cfg.ConfigError, loop.UserError, DataError, FileNotFoundError) as e:
+    except (cfg.ConfigError, UserError, DataError, FileNotFoundError, FileExistsError,
+            PermissionError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
     except loop.TrainingError as e:

@@ -10,8 +10,7 @@ import importlib
 import sys
 
 
-class UserError(Exception):
-    """An error the user can fix; printed as one line, exit code 2."""
+from mambaplace_jax.errors import UserError  # noqa: F401  (re-exported for subcommands)
 
 
 def _call(target: str):

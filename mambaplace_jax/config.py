@@ -91,8 +91,8 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
             learning_rate=3.2e-3, checkpoint_every=5 if tiny else 200,
         )),
         coarse=ml_collections.ConfigDict(dict(
-            batch_size=8 if tiny else 64, epochs=2 if tiny else (20 if paper else 8),
-            learning_rate=5e-4, lr_step=7 if paper else 3, lr_gamma=0.4, temperature=0.1,
+            batch_size=8 if tiny else 64, epochs=2 if tiny else (20 if paper else 24),
+            learning_rate=5e-4, lr_step=7 if paper else 8, lr_gamma=0.4, temperature=0.1,
             weight_decay=0.0, checkpoint_every=5 if tiny else 100,
             shuffle_hints=True, flip_poses=True,
         )),

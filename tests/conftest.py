@@ -1,4 +1,9 @@
-"""Test-wide settings: small CPU compiles, no network, a persistent compile cache."""
+"""Test-wide settings: CPU, two host devices, no network.
+
+No persistent compilation cache: with jax 0.10.2, multi-device CPU programs loaded back from it
+deadlock in their collectives (seen here: an all-reduce and an all-gather waiting on each other
+until XLA aborts the process), and the tests shard over two host devices.
+"""
 
 import os
 
@@ -8,12 +13,6 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-import jax  # noqa: E402
-
-_cache = os.path.join(os.path.expanduser("~"), ".cache", "mambaplace-jax-tests-xla")
-jax.config.update("jax_compilation_cache_dir", _cache)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 import pytest  # noqa: E402
 

@@ -79,7 +79,7 @@ def test_two_devices_give_the_same_losses(tiny_city, tmp_path):
 def _train_cmd(workdir, data, *extra):
     return [sys.executable, str(REPO / "train.py"), "--stage", "coarse", "--config",
             str(REPO / "configs/tiny.py"), "--workdir", str(workdir), "--data", str(data),
-            "--config.train.coarse.checkpoint_every=2", "--config.train.coarse.epochs=2",
+            "--config.train.coarse.checkpoint_every=2", "--config.train.max_steps=10",
             "--config.data.prefetch=0", *extra]
 
 
@@ -94,7 +94,10 @@ def _final_params(workdir):
 
 
 def test_sigkilled_run_resumes_to_identical_parameters(tiny_city, tmp_path):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": ""}
+    # One device (so a persistent compile cache is safe: see conftest), shared by the three runs.
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "",
+           "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla-cache"),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
     full = tmp_path / "full"
     subprocess.run(_train_cmd(full, tiny_city), check=True, env=env, capture_output=True)
 

@@ -36,7 +36,7 @@ from typing import Any
 import jax.numpy as jnp
 import ml_collections
 
-from mambaplace_jax.cli import UserError
+from mambaplace_jax.errors import UserError
 from mambaplace_jax.config import base_config
 from mambaplace_jax.convert.torch_state import (ConversionError, Match, load_torch_state,
                                                 match_torch_state, state_dict_from_file)

@@ -71,7 +71,7 @@ def cli_evaluate(args) -> int:
     try:
         data = SplitData(dataset, args.split)
     except ValueError as e:
-        from mambaplace_jax.cli import UserError
+        from mambaplace_jax.errors import UserError
 
         raise UserError(f"{e}; pass --data with a dataset that has a {args.split} split") from None
     log(f"evaluating {wd.family} ({wd.path}; coarse step {wd.coarse.step}"

@@ -28,7 +28,7 @@ import re
 import sys
 import numpy as np
 
-from mambaplace_jax.cli import UserError
+from mambaplace_jax.errors import UserError
 from mambaplace_jax.data import batching, text
 from mambaplace_jax.data import scene as sm
 from mambaplace_jax.data.split_view import SplitData

@@ -4,7 +4,7 @@ For each stage present (coarse required, fine optional) the BEST checkpoint (by 
 ``loop.BEST_METRIC``) is restored into a freshly built model of the config stored in that
 checkpoint's meta, so a work dir whose ``config.json`` was overwritten by a later stage still
 rebuilds each model exactly as it was trained. Every failure a user can fix is a
-``cli.UserError`` with one line saying what to do.
+``errors.UserError`` with one line saying what to do.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any, Optional
 import jax.numpy as jnp
 import ml_collections
 
-from mambaplace_jax.cli import UserError
+from mambaplace_jax.errors import UserError
 from mambaplace_jax.data import text
 from mambaplace_jax.eval import embed
 from mambaplace_jax.train import loop, steps
@@ -150,10 +150,7 @@ def hint_features(config) -> Optional[loop.HintFeatures]:
     """The frozen-T5 batch transform of a stage config (None with the embedding backbone)."""
     if config.model.text.backbone != "t5":
         return None
-    try:
-        return loop.HintFeatures(config, loop.default_cache_dir(config))
-    except loop.UserError as e:
-        raise UserError(str(e)) from None
+    return loop.HintFeatures(config, loop.default_cache_dir(config))
 
 
 def data_dir(config, override: Optional[str], *, log=print) -> Path:
@@ -161,10 +158,7 @@ def data_dir(config, override: Optional[str], *, log=print) -> Path:
     if override:
         config = ml_collections.ConfigDict(config.to_dict())
         config.data.dir = str(override)
-    try:
-        return loop.resolve_data_dir(config, log=log)
-    except loop.UserError as e:
-        raise UserError(str(e)) from None
+    return loop.resolve_data_dir(config, log=log)
 
 
 def _one_line(e: BaseException, limit: int = 160) -> str:

@@ -133,6 +133,11 @@ class MultiheadAttention(nnx.Module):
         return self.out_proj(out)
 
 
+def _layer_norm(d_model: int, eps: float, rngs: nnx.Rngs) -> nnx.LayerNorm:
+    # use_fast_variance=False: torch computes E[(x - mean)^2], not E[x^2] - mean^2.
+    return nnx.LayerNorm(d_model, epsilon=eps, use_fast_variance=False, rngs=rngs)
+
+
 class TransformerEncoderLayer(nnx.Module):
     """`torch.nn.TransformerEncoderLayer` defaults: post-norm, ReLU, LayerNorm eps 1e-5.
 
@@ -153,12 +158,8 @@ class TransformerEncoderLayer(nnx.Module):
         self.self_attn = MultiheadAttention(d_model, nhead, dropout=dropout, rngs=rngs)
         self.linear1 = torch_linear(d_model, dim_feedforward, rngs=rngs)
         self.linear2 = torch_linear(dim_feedforward, d_model, rngs=rngs)
-        self.norm1 = nnx.LayerNorm(
-            d_model, epsilon=layer_norm_eps, use_fast_variance=False, rngs=rngs
-        )
-        self.norm2 = nnx.LayerNorm(
-            d_model, epsilon=layer_norm_eps, use_fast_variance=False, rngs=rngs
-        )
+        self.norm1 = _layer_norm(d_model, layer_norm_eps, rngs)
+        self.norm2 = _layer_norm(d_model, layer_norm_eps, rngs)
         # torch's dropout, dropout1 and dropout2 share one rate; one stateless module serves all.
         self.dropout = nnx.Dropout(dropout)
 
@@ -208,15 +209,9 @@ class TransformerDecoderLayer(nnx.Module):
         self.multihead_attn = MultiheadAttention(d_model, nhead, dropout=dropout, rngs=rngs)
         self.linear1 = torch_linear(d_model, dim_feedforward, rngs=rngs)
         self.linear2 = torch_linear(dim_feedforward, d_model, rngs=rngs)
-        self.norm1 = nnx.LayerNorm(
-            d_model, epsilon=layer_norm_eps, use_fast_variance=False, rngs=rngs
-        )
-        self.norm2 = nnx.LayerNorm(
-            d_model, epsilon=layer_norm_eps, use_fast_variance=False, rngs=rngs
-        )
-        self.norm3 = nnx.LayerNorm(
-            d_model, epsilon=layer_norm_eps, use_fast_variance=False, rngs=rngs
-        )
+        self.norm1 = _layer_norm(d_model, layer_norm_eps, rngs)
+        self.norm2 = _layer_norm(d_model, layer_norm_eps, rngs)
+        self.norm3 = _layer_norm(d_model, layer_norm_eps, rngs)
         self.dropout = nnx.Dropout(dropout)
 
     def __call__(

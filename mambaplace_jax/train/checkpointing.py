@@ -9,12 +9,23 @@ by the validation metric.
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any, Optional
 
 import jax
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as policies
+
+
+class _NoMetricsNote(logging.Filter):
+    """Between evaluations steps are saved without metrics on purpose; Orbax warns each time."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "did not provide metrics" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_NoMetricsNote())
 
 
 class Checkpointer:

@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from mambaplace_jax.data import batching, store, text
 from mambaplace_jax.data.split_view import SplitData
+from mambaplace_jax.errors import UserError
 from mambaplace_jax.eval import embed
 from mambaplace_jax.models import ModelConfig, build_model
 from mambaplace_jax.train import steps
@@ -43,10 +44,6 @@ BEST_METRIC = {"pointnet": ("val_class_acc", "max"), "coarse": ("val_r5", "max")
 
 class TrainingError(RuntimeError):
     """The run cannot go on (e.g. a non-finite loss); the last good checkpoint is kept."""
-
-
-class UserError(ValueError):
-    """Bad arguments, data or work dir: a one-line message saying what to do."""
 
 
 # ----------------------------------------------------------------------------- data
@@ -97,8 +94,9 @@ class HintFeatures:
 
         t = config.model.text
         if not t.t5_dir:
-            raise UserError("model.text.backbone=t5 needs --config.model.text.t5_dir=DIR, a local "
-                            "Hugging Face T5 directory (e.g. t5-large: config.json, "
+            raise UserError("the t5 text backbone needs model.text.t5_dir (train.py: "
+                            "--config.model.text.t5_dir=DIR; convert-text2loc: --t5-dir DIR), a "
+                            "local Hugging Face T5 directory (e.g. t5-large: config.json, "
                             "model.safetensors, tokenizer files)")
         cache = T5FeatureCache(cache_root / "t5-features", t.t5_dir, t.t5_max_len)
         self.features, mask = cache.encode_all(text.all_hint_sentences())
@@ -258,7 +256,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
     model = build_stage_model(config, stage, tokenizer.vocab_size)
     if stage != "pointnet" and config.train.pointnet_checkpoint:
         load_pointnet_into(model, config.train.pointnet_checkpoint, config, log=log)
-    elif stage != "pointnet":
+    elif stage != "pointnet" and getattr(model.object_encoder, "pointnet", None) is not None:
         log("PointNet++ starts from scratch (no train.pointnet_checkpoint given)")
     graphdef, params, rest = steps.split_model(model)
     del model
