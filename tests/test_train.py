@@ -175,3 +175,26 @@ def test_work_dir_of_another_family_is_refused(tiny_city, tmp_path):
         loop.train_and_evaluate(other, str(tmp_path / "w"), "fine")
     with pytest.raises(loop.UserError, match="--resume"):
         loop.train_and_evaluate(config, str(tmp_path / "w"), "coarse")
+
+
+@pytest.mark.slow
+def test_pointnet_stage_initializes_the_object_encoder(tiny_city, tmp_path):
+    config = _tiny(**{"train.max_steps": 2, "data.prefetch": 0})
+    config.data.dir = str(tiny_city)
+    loop.train_and_evaluate(config, str(tmp_path / "pn"), "pointnet")
+    ck = Checkpointer(str(tmp_path / "pn" / "checkpoints" / "pointnet"))
+    import orbax.checkpoint as ocp
+
+    saved = ocp.StandardCheckpointer().restore(
+        tmp_path / "pn" / "checkpoints" / "pointnet" / str(ck.latest_step()) / "state")
+    config.model.class_embed = False
+    config.train.pointnet_checkpoint = str(tmp_path / "pn")
+    model = loop.build_stage_model(config, "coarse", 50)
+    loop.load_pointnet_into(model, config.train.pointnet_checkpoint, config, log=lambda *_: None)
+    from flax import nnx
+
+    got = jax.tree.leaves(nnx.state(model.object_encoder.pointnet, nnx.Param))
+    want = jax.tree.leaves(saved["params"])
+    assert len(got) == len(want) > 0
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
