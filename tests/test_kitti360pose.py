@@ -280,7 +280,7 @@ def test_malicious_globals_are_refused_and_never_run(tmp_path):
     marker = tmp_path / "pwned"
     for data, name in _evil_pickles(marker):
         with pytest.raises(unpickle.UnsafePickleError) as e:
-            unpickle.loads(data, name="evil.pkl")
+            unpickle.restricted_loads(data, name="evil.pkl")
         assert name in str(e.value) and "evil.pkl" in str(e.value)
         assert e.value.global_name == name
         assert not marker.exists()
@@ -291,7 +291,7 @@ def test_refused_module_is_never_imported(tmp_path, monkeypatch):
     (tmp_path / "evilmod_k3.py").write_text(f"open({str(marker)!r}, 'w').close()\nx = 1\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     with pytest.raises(unpickle.UnsafePickleError, match="evilmod_k3.x"):
-        unpickle.loads(b"\x80\x04\x8c\x0aevilmod_k3\x8c\x01x\x93.", name="f.pkl")
+        unpickle.restricted_loads(b"\x80\x04\x8c\x0aevilmod_k3\x8c\x01x\x93.", name="f.pkl")
     assert not marker.exists() and "evilmod_k3" not in sys.modules
 
 
@@ -301,22 +301,22 @@ def test_reconstruction_helpers_refuse_other_uses(mods):
     bad = (b"ccopy_reg\n_reconstructor\n(cdatapreparation.kitti360pose.imports\nCell\n"
            b"c__builtin__\nset\n(lp0\ntR.")
     with pytest.raises(store.DataError, match="only dataset classes on object"):
-        unpickle.loads(bad, name="x.pkl")
+        unpickle.restricted_loads(bad, name="x.pkl")
     # _codecs.encode with a codec other than latin-1
     bad = b"c_codecs\nencode\n(Vabc\nVrot13\ntR."
     with pytest.raises(store.DataError, match="latin-1"):
-        unpickle.loads(bad, name="x.pkl")
+        unpickle.restricted_loads(bad, name="x.pkl")
     # _reconstruct of a non-ndarray class
     bad = (b"cnumpy._core.multiarray\n_reconstruct\n(cdatapreparation.kitti360pose.imports\nCell\n"
            b"(I0\ntS'b'\ntR.")
     with pytest.raises(store.DataError, match="only numpy.ndarray"):
-        unpickle.loads(bad, name="x.pkl")
+        unpickle.restricted_loads(bad, name="x.pkl")
     # numpy.ndarray is only a marker for _reconstruct, never called (e.g. to allocate)
     with pytest.raises(store.DataError, match="not callable"):
-        unpickle.loads(b"cnumpy\nndarray\n((I1000\ntI1\ntR.", name="x.pkl")
+        unpickle.restricted_loads(b"cnumpy\nndarray\n((I1000\ntI1\ntR.", name="x.pkl")
     # the test's real class is pickled, yet what comes back is always the stand-in
     for protocol in (0, 2, 5):
-        back = unpickle.loads(pickle.dumps(_bag(cell_cls, id="0000_00000"), protocol=protocol))
+        back = unpickle.restricted_loads(pickle.dumps(_bag(cell_cls, id="0000_00000"), protocol=protocol))
         assert type(back) is unpickle.Cell and vars(back) == {"id": "0000_00000"}
 
 

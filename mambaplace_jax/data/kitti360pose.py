@@ -237,7 +237,7 @@ def convert_pose(p, scene_short: str) -> tuple[sm.Pose, int]:
 # ----------------------------------------------------------------------------- files
 
 def _load_list(path: Path, what: str) -> list:
-    data = unpickle.load(path)
+    data = unpickle.restricted_load(path)
     if not isinstance(data, (list, tuple)):
         raise DataError(str(path), "file", what,
                         f"expected a list of {what} records, got {type(data).__name__}")

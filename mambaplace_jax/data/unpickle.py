@@ -182,12 +182,12 @@ def _load(f, name: str):
                         f"{type(e).__name__}: {e}") from None
 
 
-def loads(data: bytes, *, name: str = "<bytes>"):
+def restricted_loads(data: bytes, *, name: str = "<bytes>"):
     """Unpickle ``data`` with the allow-list; errors name ``name``."""
     return _load(io.BytesIO(data), name)
 
 
-def load(path: str | os.PathLike):
+def restricted_load(path: str | os.PathLike):
     """Unpickle a file with the allow-list (streamed, not read whole); errors name the file."""
     with open(path, "rb") as f:
         return _load(f, str(path))
