@@ -88,7 +88,7 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
     c.train = ml_collections.ConfigDict(dict(
         pointnet=ml_collections.ConfigDict(dict(
             batch_size=32 if tiny else 256, epochs=1 if tiny else (20 if paper else 2),
-            learning_rate=3.2e-3, checkpoint_every=5 if tiny else 200,
+            learning_rate=3.2e-3, weight_decay=0.0, checkpoint_every=5 if tiny else 200,
         )),
         coarse=ml_collections.ConfigDict(dict(
             batch_size=8 if tiny else 64, epochs=2 if tiny else (20 if paper else 24),

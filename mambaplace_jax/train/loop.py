@@ -144,10 +144,9 @@ def build_stage_model(config, stage: str, vocab_size: int) -> nnx.Module:
 
 def make_tx(stage_config, params) -> optax.GradientTransformation:
     """Adam with the learning rate as state, so the loop can set the epoch's rate."""
-    make = (lambda learning_rate: steps.make_optimizer(learning_rate, stage_config.weight_decay,
-                                                       params)) if "weight_decay" in stage_config \
-        else optax.adam
-    return optax.inject_hyperparams(make)(learning_rate=stage_config.learning_rate)
+    return optax.inject_hyperparams(
+        lambda learning_rate: steps.make_optimizer(learning_rate, stage_config.weight_decay, params)
+    )(learning_rate=stage_config.learning_rate)
 
 
 def epoch_learning_rate(stage: str, tc, epoch: int) -> float:

@@ -144,11 +144,3 @@ def make_optimizer(learning_rate, weight_decay: float, params) -> optax.Gradient
     if weight_decay > 0:
         return optax.adamw(learning_rate, weight_decay=weight_decay, mask=no_decay_mask(params))
     return optax.adam(learning_rate)
-
-
-def step_schedule(base_lr: float, steps_per_epoch: int, lr_step: int, gamma: float):
-    """StepLR stepped once per epoch: ``base_lr * gamma ** (epoch // lr_step)``."""
-    def schedule(count):
-        epoch = count // max(steps_per_epoch, 1)
-        return base_lr * gamma ** (epoch // max(lr_step, 1))
-    return schedule
