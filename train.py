@@ -26,7 +26,7 @@ def main(argv=None) -> int:
 
     from mambaplace_jax import config as cfg
     from mambaplace_jax.data.store import DataError
-    from mambaplace_jax.errors import UserError
+    from mambaplace_jax.errors import UserError, one_line
     from mambaplace_jax.train import loop
 
     try:
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
         loop.train_and_evaluate(config, workdir, args.stage, resume=args.resume)
     except (cfg.ConfigError, UserError, DataError, FileNotFoundError, FileExistsError,
             PermissionError) as e:
-        print(f"train.py: error: {e}", file=sys.stderr)
+        print(f"train.py: error: {one_line(e)}", file=sys.stderr)
         return 2
     except loop.TrainingError as e:
         print(f"train.py: {e}", file=sys.stderr)

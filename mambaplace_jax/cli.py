@@ -10,7 +10,7 @@ import importlib
 import sys
 
 
-from mambaplace_jax.errors import UserError  # noqa: F401  (re-exported for subcommands)
+from mambaplace_jax.errors import UserError, one_line  # UserError re-exported for subcommands
 
 
 def _call(target: str):
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     try:
         rc = args.run(args)
     except (UserError, DataError, FileNotFoundError, FileExistsError, PermissionError) as e:
-        print(f"mambaplace {args.command}: error: {e}", file=sys.stderr)
+        print(f"mambaplace {args.command}: error: {one_line(e)}", file=sys.stderr)
         return 2
     return int(rc or 0)
 

@@ -60,7 +60,9 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
         # PointNet++: PointNet++ costs seconds per CPU step, so the CPU sizes use the label.
         class_embed=not paper,
         text=ml_collections.ConfigDict(dict(
-            backbone="embedding",  # "embedding" (learned, offline default) or "t5" (frozen)
+            # "embedding" (learned, the offline default) or "t5" (frozen; the paper, so `paper`
+            # uses it and needs t5_dir)
+            backbone="t5" if paper else "embedding",
             t5_dir="",  # a local Hugging Face T5 directory (config.json + model.safetensors)
             t5_max_len=24,
             word_dim=32 if tiny else (1024 if paper else 128),  # embedding width (T5: d_model)

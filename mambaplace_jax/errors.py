@@ -3,3 +3,8 @@
 
 class UserError(Exception):
     """Bad arguments, data, config or work dir; the message says what to do."""
+
+
+def one_line(error: BaseException) -> str:
+    """The message on one line (some library messages span several)."""
+    return " ".join(str(error).split())

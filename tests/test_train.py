@@ -198,3 +198,17 @@ def test_pointnet_stage_initializes_the_object_encoder(tiny_city, tmp_path):
     assert len(got) == len(want) > 0
     for a, b in zip(got, want):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_t5_directory_without_weights_is_one_line_exit_2(tiny_city, tmp_path):
+    empty = tmp_path / "t5"
+    empty.mkdir()
+    r = subprocess.run([sys.executable, str(REPO / "train.py"), "--stage", "coarse", "--config",
+                        str(REPO / "configs/tiny.py"), "--data", str(tiny_city), "--workdir",
+                        str(tmp_path / "w"), "--config.model.text.backbone=t5",
+                        "--config.model.text.word_dim=32", f"--config.model.text.t5_dir={empty}"],
+                       capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert r.returncode == 2, r.stderr
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and str(empty) in err[0], err
+    assert not any((tmp_path / "w").iterdir()) if (tmp_path / "w").exists() else True

@@ -82,6 +82,14 @@ def load_tokenizer(workdir: Path, train_data: SplitData) -> text.WordTokenizer:
     return tok
 
 
+def check_t5_dir(config) -> None:
+    if config.model.text.backbone == "t5" and not config.model.text.t5_dir:
+        raise UserError("the t5 text backbone needs model.text.t5_dir (train.py: "
+                        "--config.model.text.t5_dir=DIR; convert-text2loc: --t5-dir DIR), a "
+                        "local Hugging Face T5 directory (e.g. t5-large: config.json, "
+                        "model.safetensors, tokenizer files)")
+
+
 class HintFeatures:
     """Adds frozen T5 features ``hint_t5`` / ``hint_t5_mask`` to batches (backbone ``t5``).
 
@@ -93,11 +101,7 @@ class HintFeatures:
         from mambaplace_jax.text.feature_cache import T5FeatureCache
 
         t = config.model.text
-        if not t.t5_dir:
-            raise UserError("the t5 text backbone needs model.text.t5_dir (train.py: "
-                            "--config.model.text.t5_dir=DIR; convert-text2loc: --t5-dir DIR), a "
-                            "local Hugging Face T5 directory (e.g. t5-large: config.json, "
-                            "model.safetensors, tokenizer files)")
+        check_t5_dir(config)
         cache = T5FeatureCache(cache_root / "t5-features", t.t5_dir, t.t5_max_len)
         self.features, mask = cache.encode_all(text.all_hint_sentences())
         self.mask = mask.astype(bool)
@@ -225,6 +229,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
     """Train one stage; returns the final validation metrics."""
     if stage not in STAGES:
         raise UserError(f"--stage must be one of {STAGES}")
+    if stage != "pointnet":
+        check_t5_dir(config)
     workdir = Path(workdir).absolute()
     try:
         workdir.mkdir(parents=True, exist_ok=True)
@@ -244,9 +250,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
     data_dir = resolve_data_dir(config, log=log)
     dataset = store.load_dataset(data_dir)
     train_data, val_data = SplitData(dataset, "train"), SplitData(dataset, "val")
-    tokenizer = load_tokenizer(workdir, train_data)
+    # T5 first: a T5 directory without weights fails before anything is written.
     features = (HintFeatures(config, default_cache_dir(config))
                 if config.model.text.backbone == "t5" and stage != "pointnet" else None)
+    tokenizer = load_tokenizer(workdir, train_data)
     (workdir / "config.json").write_text(config.to_json_best_effort(indent=1, sort_keys=True))
 
     tc = getattr(config.train, stage)
