@@ -55,7 +55,10 @@ def main() -> None:
           "configs/FAMILY.py --workdir runs/results/FAMILY-sSEED --config.seed=SEED "
           f"--config.train.coarse.epochs={a.coarse_epochs}`, the same with `--stage fine` and "
           f"`--config.train.fine.epochs={a.fine_epochs}`, then `mambaplace evaluate --workdir ... "
-          "--split val|test --json`).\n")
+          "--split val|test --json`). Localization columns are means over the seeds. All runs: "
+          "the `small` size (word embeddings, class-label object features, no T5, no "
+          "PointNet++), so these compare the mixers on equal terms, not the paper's setup; the "
+          "paper's KITTI360Pose numbers are printed beside them for reference only.\n")
     for split in ("val", "test"):
         print(f"## {split}\n")
         print("| model | n | R@1 | R@3 | R@5 | loc k=1 (5/10/15 m) | loc k=5 | loc k=10 | fine error m |")
