@@ -197,29 +197,40 @@ def load_pointnet_into(model: nnx.Module, pointnet_workdir: str, config, *, log=
 
 # ----------------------------------------------------------------------------- evaluation
 
-def validate(stage: str, graphdef, state, val: SplitData, config, tokenizer,
-             features: Optional[HintFeatures]) -> dict[str, float]:
-    """The stage's validation metrics (names prefixed ``val_``)."""
-    if stage == "coarse":
-        enc = embed.Encoder(graphdef, state.params, state.rest)
-        res = embed.evaluate_retrieval(enc, val, config, tokenizer, features=features)
-        return {f"val_r{k}": v for k, v in res["retrieval_recall"].items()}
-    it = make_iterator(stage, val, config, tokenizer, train=False,
-                       batch_size=config.eval.batch_size, seed=config.seed)
-    eval_step = jax.jit(steps.make_eval_step(graphdef, make_stage(stage, config)))
-    sums: dict[str, float] = {}
-    count = 0
-    emesh = data_mesh(config.eval.batch_size)
-    for _ in range(it.batches_per_epoch):
-        batch = next(it)
-        n = int(batch["valid"].sum())
-        if features is not None:
-            batch = features(batch)
-        m = eval_step(state, shard_batch(batch, emesh))
-        for k, v in m.items():
-            sums[k] = sums.get(k, 0.0) + float(v) * n
-        count += n
-    return {f"val_{k}": v / max(count, 1) for k, v in sums.items()}
+class Validator:
+    """The stage's validation metrics (names prefixed ``val_``) of a state.
+
+    Built once per run, so its jitted functions compile once, not at every epoch.
+    """
+
+    def __init__(self, stage: str, graphdef, val: SplitData, config, tokenizer,
+                 features: Optional[HintFeatures]):
+        self.stage, self.val, self.config, self.tokenizer = stage, val, config, tokenizer
+        self.features = features
+        self.encoder = embed.Encoder(graphdef, None, None) if stage == "coarse" else None
+        self.eval_step = jax.jit(steps.make_eval_step(graphdef, make_stage(stage, config)))
+
+    def __call__(self, state: steps.TrainState) -> dict[str, float]:
+        config = self.config
+        if self.encoder is not None:
+            self.encoder.params, self.encoder.rest = state.params, state.rest
+            res = embed.evaluate_retrieval(self.encoder, self.val, config, self.tokenizer,
+                                           features=self.features)
+            return {f"val_r{k}": v for k, v in res["retrieval_recall"].items()}
+        it = make_iterator(self.stage, self.val, config, self.tokenizer, train=False,
+                           batch_size=config.eval.batch_size, seed=config.seed)
+        mesh = data_mesh(config.eval.batch_size)
+        sums: dict[str, float] = {}
+        count = 0
+        for _ in range(it.batches_per_epoch):
+            batch = next(it)
+            n = int(batch["valid"].sum())
+            if self.features is not None:
+                batch = self.features(batch)
+            for k, v in self.eval_step(state, shard_batch(batch, mesh)).items():
+                sums[k] = sums.get(k, 0.0) + float(v) * n
+            count += n
+        return {f"val_{k}": v / max(count, 1) for k, v in sums.items()}
 
 
 # ----------------------------------------------------------------------------- the job
@@ -288,6 +299,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
         total = min(total, config.train.max_steps)
     warmup_steps = it.batches_per_epoch * tc.get("warmup_epochs", 0)
     metrics_log = MetricsLog(workdir)
+    validator = Validator(stage, graphdef, val_data, config, tokenizer, features)
     source = batching.Prefetch(it, depth=config.data.prefetch) if config.data.prefetch else it
     log(f"training {config.model.family} {stage} on {data_dir} -> {workdir} "
         f"({total} steps, batch {tc.batch_size}, {mesh.devices.size} device(s))")
@@ -328,8 +340,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
             bar.update(1)
             end_of_epoch = step % it.batches_per_epoch == 0 or step == total
             if end_of_epoch:
-                val_metrics = validate(stage, graphdef, state, val_data, config, tokenizer,
-                                       features)
+                val_metrics = validator(state)
                 metrics_log.write({"step": step, "stage": stage, "split": "val", "epoch": epoch,
                                    **val_metrics})
                 log(f"{stage} epoch {epoch + 1}: " + ", ".join(
