@@ -287,3 +287,59 @@ def test_class_embed_reads_the_label_and_maps_like_the_reference():
     b = enc({**batch, "object_label": np.array([[0, 1, 2], [0, 6, 21]], np.int32)}, object_mask=mask)
     assert np.abs(np.asarray(a - b))[1, 1].max() > 0  # the label changes the object's vector
     np.testing.assert_array_equal(np.asarray(a)[0], np.asarray(b)[0])
+
+
+def _switched(stage, section, key, value):
+    c = base_config("mambaplace", "tiny")
+    c.model.object_features = ("color", "position", "num")
+    c.model[section][key] = value
+    return build_model(ModelConfig.from_config(c.model, vocab_size=V), stage, rngs=nnx.Rngs(0))
+
+
+@pytest.mark.parametrize("stage,section,key,value,attr", [
+    ("coarse", "text", "tam_head", "per_hint", "language_encoder.out_mlp"),
+    ("coarse", "text", "tam_head", "after_pool", "language_encoder.out_mlp"),
+    ("coarse", "text", "tam_mamba", False, "language_encoder.tam_block"),
+    ("coarse", "text", "tam_residual_attention", True, None),
+    ("coarse", "cell", "pcm_residual", False, None),
+    ("coarse", "cell", "pcm_blocks", 1, "cell_encoder.pcm_blocks"),
+    ("fine", "fine", "fusion", "ccat", "cross_hints"),
+    ("fine", "fine", "fusion", "ccam_release", "layers"),
+])
+def test_mambaplace_departures_are_switches(stage, section, key, value, attr):
+    """Each place where the paper variant departs from the released code is a config switch that
+    changes the model (structure where `attr` names the part, else the output) and stays masked."""
+    base, model = get_model("mambaplace", stage), _switched(stage, section, key, value)
+    if attr is not None:
+        def part(m):
+            for name in attr.split("."):
+                m = getattr(m, name)
+            return m
+        before, after = part(base), part(model)
+        assert (before is None) != (after is None) or len(before) != len(after)
+    _, eval_base, _ = jitted(base)
+    state, eval_fn, _ = jitted(model)
+    batch = make_batch()
+    out = eval_fn(state, batch)
+    assert all(np.isfinite(np.asarray(a)).all() for a in jax.tree.leaves(out))
+    padded = eval_fn(state, perturb_padding(batch))
+    for a, b in zip(jax.tree.leaves(_valid(out)), jax.tree.leaves(_valid(padded))):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    if attr is None:
+        base_out = eval_base(nnx.split(base)[1], batch)
+        assert any(not np.allclose(np.asarray(a), np.asarray(b))
+                   for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(base_out)))
+
+
+def test_tam_head_default_and_the_pre_switch_configs():
+    c = base_config("mambaplace", "small")
+    assert ModelConfig.from_config(c.model, vocab_size=V).text.tam_head == "none"
+    old = c.model.to_dict()
+    del old["text"]["tam_head"]  # a config.json written before the switch existed
+    assert ModelConfig.from_config(old, vocab_size=V).text.tam_head == "after_pool"
+    c.model.text.tam_head = "after_max"
+    with pytest.raises(ValueError, match="tam_head"):
+        ModelConfig.from_config(c.model, vocab_size=V)
+    c.model.text.tam_head, c.model.fine.fusion = "none", "ccam2"
+    with pytest.raises(ValueError, match="fine.fusion"):
+        ModelConfig.from_config(c.model, vocab_size=V)

@@ -14,7 +14,7 @@ from mambaplace_jax.nn.pointnet import PointNet2
 
 from .cell_encoder import CellEncoder
 from .coarse import CoarseModel
-from .common import MambaBlock, l2_normalize, masked_max
+from .common import MambaBlock, l2_normalize
 from .config import (CellConfig, FineConfig, Mamba2Config, MambaConfig, ModelConfig, TextConfig)
 from .fine import FineModel, OffsetMLP
 from .language_encoder import LanguageEncoder
@@ -49,5 +49,5 @@ __all__ = [
     "STAGES", "TORCH_IGNORE", "TORCH_RENAMES", "CellConfig", "CellEncoder", "CoarseModel",
     "FineConfig", "FineModel", "LanguageEncoder", "Mamba2Config", "MambaBlock", "MambaConfig",
     "ModelConfig", "ObjectEncoder", "OffsetMLP", "TextConfig", "build_model", "conversion_kwargs",
-    "l2_normalize", "masked_max",
+    "l2_normalize",
 ]

@@ -4,8 +4,9 @@ Input: the first ``cell.slots`` (28) object vectors of each cell, each L2-normal
 
 * ``text2loc``: ``obj_inter_module`` = ``transformer_layers`` x TransformerEncoderLayer(D, heads,
   ff_dim) (x <- layer(x), no extra residual), max over the objects.
-* ``mambaplace`` (the paper's PCM, eqs. 6-9): ``pcm_blocks`` residual blocks
-  x <- x + Mamba(LayerNorm(x)). Eq. 6 M = Linear(LN(I)) is the norm + ``in_proj``; eq. 7
+* ``mambaplace`` (the paper's PCM, eqs. 6-9): ``cell.pcm_blocks`` residual blocks
+  x <- x + Mamba(LayerNorm(x)) (``cell.pcm_residual=False``: x <- Mamba(LayerNorm(x)), the
+  release's block without its residual). Eq. 6 M = Linear(LN(I)) is the norm + ``in_proj``; eq. 7
   H1 = SiLU(DwConv(M)), G1 = SelectiveSSM(H1) the conv + scan path; eq. 8 G2 = SiLU(Linear(M))
   the gate z; eq. 9 P' = Linear(G1 * G2) ``out_proj`` (mamba_ssm multiplies the paths, the paper
   writes "+"); the residual is the paper's "residual connections". Single forward scan in stored
@@ -27,7 +28,9 @@ from flax import nnx
 
 from mambaplace_jax.nn.attention import TransformerEncoderLayer
 
-from .common import MambaBlock, l2_normalize, masked_max, split_rng
+from mambaplace_jax.nn.pool import max_pool
+
+from .common import MambaBlock, l2_normalize, split_rng
 from .config import ModelConfig
 
 
@@ -80,5 +83,5 @@ class CellEncoder(nnx.Module):
             x = self.layers(x, mask=mask, residual=False)
         else:
             for block in self.pcm_blocks:
-                x = block(x, mask=mask, residual=True)
-        return l2_normalize(masked_max(x, mask, axis=1))
+                x = block(x, mask=mask, residual=self.cfg.cell.pcm_residual)
+        return l2_normalize(max_pool(x, mask, axis=1))

@@ -1,4 +1,4 @@
-"""Small pieces shared by the models: L2 normalization, masked max-pooling, rng splitting, and the
+"""Small pieces shared by the models: L2 normalization, rng splitting, and the
 pre-norm Mamba block (``LayerNorm -> Mamba-1``, torch names ``norm`` / ``mixer`` as mamba_ssm's
 ``Block``)."""
 
@@ -17,18 +17,6 @@ def l2_normalize(x: jax.Array, axis: int = -1, eps: float = 1e-12) -> jax.Array:
     """``torch.nn.functional.normalize``: x / max(||x||, eps); zero vectors stay zero (finite grads)."""
     sq = jnp.sum(jnp.square(x), axis=axis, keepdims=True)
     return x * jax.lax.rsqrt(jnp.maximum(sq, eps * eps))
-
-
-def masked_max(x: jax.Array, mask: jax.Array | None, axis: int) -> jax.Array:
-    """Max of x (..., L, ..., F) over `axis` where mask (x.shape[:-1]) is True; 0 if none is.
-
-    ``mask=None`` is the plain max over all positions (the references' unmasked pooling).
-    """
-    if mask is None:
-        return jnp.max(x, axis=axis)
-    m = jnp.expand_dims(mask.astype(bool), -1)
-    out = jnp.max(jnp.where(m, x, -jnp.inf), axis=axis)
-    return jnp.where(jnp.any(m, axis=axis), out, jnp.zeros((), x.dtype))
 
 
 def split_rng(rng: jax.Array | None, n: int) -> list:

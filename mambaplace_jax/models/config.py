@@ -16,6 +16,7 @@ FAMILIES = ("mambaplace", "mambaplace_release", "text2loc")
 BACKBONES = ("embedding", "t5")
 OBJECT_FEATURES = ("class", "color", "position", "num")  # the reference's concatenation order
 FINE_FUSION = {"text2loc": "ccat", "mambaplace": "ccam", "mambaplace_release": "ccam_release"}
+TAM_HEADS = ("none", "per_hint", "after_pool")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +29,10 @@ class TextConfig:
     inter_heads: int = 4
     vocab_size: int | None = None  # required by the "embedding" backbone
     t5_dir: str = ""
+    # The paper variant's TAM (family mambaplace), each part a switch; see language_encoder.py.
+    tam_mamba: bool = True  # the residual Mamba block over the sentences (False: "w/o TAM's Mamba")
+    tam_residual_attention: bool = False  # x + layer(x) around the sentence layer, as HTM / release
+    tam_head: str = "none"  # out MLP: "none" | "per_hint" (before the max) | "after_pool"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +57,7 @@ class Mamba2Config:
 @dataclasses.dataclass(frozen=True)
 class CellConfig:
     pcm_blocks: int = 2
+    pcm_residual: bool = True  # x + Mamba(LN(x)) (the paper); False: Mamba(LN(x)) as the release
     transformer_layers: int = 2
     heads: int = 4
     ff_dim: int = 512
@@ -64,6 +70,7 @@ class FineConfig:
     heads: int = 4
     ff_dim: int = 512
     mamba_blocks: int = 2
+    fusion: str = ""  # "" (the family's own) | "ccat" | "ccam" | "ccam_release"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +99,11 @@ class ModelConfig:
             raise ValueError(f"unknown model family {self.family!r}; choose one of {FAMILIES}")
         if self.text.backbone not in BACKBONES:
             raise ValueError(f"unknown text backbone {self.text.backbone!r}; choose one of {BACKBONES}")
+        if self.text.tam_head not in TAM_HEADS:
+            raise ValueError(f"unknown text.tam_head {self.text.tam_head!r}; choose one of {TAM_HEADS}")
+        if self.fine.fusion and self.fine.fusion not in FINE_FUSION.values():
+            raise ValueError(f"unknown fine.fusion {self.fine.fusion!r}; choose one of "
+                             f"{sorted(FINE_FUSION.values())} or '' (the family's own)")
         bad = [f for f in self.object_features if f not in OBJECT_FEATURES]
         if bad or not self.object_features:
             raise ValueError(f"object_features {self.object_features!r}: use a non-empty subset of {OBJECT_FEATURES}")
@@ -101,8 +113,9 @@ class ModelConfig:
 
     @property
     def fine_fusion(self) -> str:
-        """"ccat" (text2loc), "ccam" (mambaplace, the paper) or "ccam_release" (first-commit CCAM)."""
-        return FINE_FUSION[self.family]
+        """``fine.fusion``, or the family's own: "ccat" (text2loc), "ccam" (mambaplace, the paper)
+        or "ccam_release" (first-commit CCAM)."""
+        return self.fine.fusion or FINE_FUSION[self.family]
 
     @classmethod
     def from_config(cls, section: Any, *, vocab_size: int | None = None) -> "ModelConfig":
@@ -113,6 +126,10 @@ class ModelConfig:
         ``d_model`` must equal ``text.word_dim``.
         """
         d = _to_dict(section)
+        text = _to_dict(d.get("text", {}))
+        if d.get("family", "mambaplace") == "mambaplace" and "tam_head" not in text:
+            # configs saved before the switch existed had the head after the pool
+            d["text"] = {**text, "tam_head": "after_pool"}
 
         def sub(klass, key, **extra):
             names = {f.name for f in dataclasses.fields(klass)} - set(extra)

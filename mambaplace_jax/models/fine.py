@@ -36,9 +36,10 @@ from flax import nnx
 
 from mambaplace_jax.nn.attention import TransformerDecoderLayer
 from mambaplace_jax.nn.mlp import torch_linear
+from mambaplace_jax.nn.pool import max_pool
 
 from .coarse import object_rows
-from .common import MambaBlock, l2_normalize, masked_max, split_rng
+from .common import MambaBlock, l2_normalize, split_rng
 from .config import ModelConfig
 from .language_encoder import LanguageEncoder
 from .object_encoder import ObjectEncoder
@@ -116,7 +117,7 @@ class FineModel(nnx.Module):
                 o = block(o, mask=omask, residual=True)
                 o = self.cross_objects[i + 1](o, h, tgt_key_padding_mask=omask, train=train,
                                               rng=keys[i + 1])
-            return self.mlp_offsets(masked_max(o, omask, axis=1))
+            return self.mlp_offsets(max_pool(o, omask, axis=1))
 
         for i in range(len(self.cross_objects)):
             o = self.cross_objects[i](o, h, tgt_key_padding_mask=omask, train=train, rng=keys[2 * i])
@@ -127,4 +128,4 @@ class FineModel(nnx.Module):
                     h = jnp.swapaxes(self.layers(jnp.swapaxes(h, 0, 1), residual=False), 0, 1) + h
                 else:
                     h = self.layers(h, residual=True)
-        return self.mlp_offsets(jnp.max(h, axis=1))
+        return self.mlp_offsets(max_pool(h, axis=1))

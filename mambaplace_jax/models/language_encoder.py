@@ -22,10 +22,19 @@ Coarse text descriptor (``__call__``, L2-normalized), by family:
     eqs. 3-4  H = SiLU(Conv(Linear(.))), G1 = SSM(.), G2 = SiLU(Linear(.)), eq. 4 Y = f((H, G1), G2)
               -> ``tam_block``: one Mamba-1 mixer (in_proj -> causal depthwise conv + SiLU ->
                  selective SSM, gated by SiLU(z) -> out_proj) over the 6 sentence vectors, wrapped
-                 as a pre-norm residual block Y = X + Mamba(LayerNorm(X))
-    eq. 5  T' = MLP(Atten(Y)), Atten a repeat of eq. 2   -> ``inter_module`` (plain post-norm
-              encoder layers over the sentences), max over the 6 sentences, ``out_mlp``
-              (Linear -> ReLU -> Linear, no BatchNorm); then L2-normalize.
+                 as a pre-norm residual block Y = X + Mamba(LayerNorm(X)) (``text.tam_mamba``)
+    eq. 5  T' = MLP(Atten(Y)), Atten a repeat of eq. 2   -> ``inter_module`` (post-norm encoder
+              layers over the sentences; ``text.tam_residual_attention`` adds the HTM / release
+              residual x + layer(x)), max over the 6 sentences, L2-normalize.
+
+  Where the MLP of eq. 5 goes (``text.tam_head``). The paper does not say where the sentences
+  are pooled, and neither the released MambaPlace code (Mamba-2 -> x + inter_module(x) -> max)
+  nor Text2Loc has any layer after the pool. Choices: ``none`` (no head, as the released code;
+  the default), ``per_hint`` (``out_mlp`` on each sentence before the max) and ``after_pool``
+  (``out_mlp`` on the pooled vector, our first reading). The ablation in RESULTS.md
+  (``benchmarks/ablation.py``) measured ``after_pool`` far behind: a head after the pool puts the
+  text embeddings in a subspace of their own (low cosine with their cells) and fits the in-batch
+  loss without ranking the map. ``out_mlp`` is Linear -> ReLU -> Linear, no BatchNorm.
 """
 
 from __future__ import annotations
@@ -38,7 +47,9 @@ from mambaplace_jax.nn.attention import TransformerEncoderLayer
 from mambaplace_jax.nn.mamba import Mamba2
 from mambaplace_jax.nn.mlp import MLP
 
-from .common import MambaBlock, l2_normalize, masked_max, split_rng
+from mambaplace_jax.nn.pool import max_pool
+
+from .common import MambaBlock, l2_normalize, split_rng
 from .config import ModelConfig
 
 
@@ -70,8 +81,9 @@ class LanguageEncoder(nnx.Module):
                 mamba2 = Mamba2(d, d_state=m2.d_state, d_conv=m2.d_conv, expand=m2.expand,
                                 headdim=m2.headdim, scan_mode=cfg.scan_mode, rngs=rngs)
             if cfg.family == "mambaplace":
-                tam = MambaBlock(d, cfg, rngs=rngs)
-                out_mlp = MLP([d, d, d], final_relu=False, batchnorm=False, rngs=rngs)
+                tam = MambaBlock(d, cfg, rngs=rngs) if t.tam_mamba else None
+                if t.tam_head != "none":
+                    out_mlp = MLP([d, d, d], final_relu=False, batchnorm=False, rngs=rngs)
             inter = nnx.List([
                 TransformerEncoderLayer(d, t.inter_heads, 4 * d, cfg.dropout, rngs=rngs)
                 for _ in range(t.inter_layers)])
@@ -107,7 +119,7 @@ class LanguageEncoder(nnx.Module):
         kpm = None if cfg.reference_quirks else mask
         for layer, key in zip(self.intra_module, split_rng(rng, len(self.intra_module))):
             x = layer(x, key_padding_mask=kpm, train=train, rng=key)
-        x = masked_max(x, kpm, axis=1).reshape(b, h, w)
+        x = max_pool(x, kpm, axis=1).reshape(b, h, w)
         return self.inter_mlp(x, mask=_sample_rows(batch, (b, h)), train=train)
 
     def __call__(self, batch: dict, *, train: bool = False, rng: jax.Array | None = None) -> jax.Array:
@@ -117,15 +129,19 @@ class LanguageEncoder(nnx.Module):
         r_tok, r_mix = split_rng(rng, 2)
         x = self.hint_tokens(batch, train=train, rng=r_tok)
         keys = split_rng(r_mix, len(self.inter_module))
-        if self.cfg.family == "mambaplace":
+        t = self.cfg.text
+        tam = self.cfg.family == "mambaplace"
+        if self.tam_block is not None:
             x = self.tam_block(x, residual=True)
-            for layer, key in zip(self.inter_module, keys):
-                x = layer(x, train=train, rng=key)
-            x = self.out_mlp(jnp.max(x, axis=1))
-        else:
-            if self.mamba_layer_inter is not None:
-                x = self.mamba_layer_inter(x)
-            for layer, key in zip(self.inter_module, keys):
-                x = x + layer(x, train=train, rng=key)
-            x = jnp.max(x, axis=1)
+        if self.mamba_layer_inter is not None:
+            x = self.mamba_layer_inter(x)
+        residual = t.tam_residual_attention if tam else True  # HTM's extra residual
+        for layer, key in zip(self.inter_module, keys):
+            y = layer(x, train=train, rng=key)
+            x = x + y if residual else y
+        if tam and t.tam_head == "per_hint":
+            x = self.out_mlp(x)
+        x = max_pool(x, axis=1)
+        if tam and t.tam_head == "after_pool":
+            x = self.out_mlp(x)
         return l2_normalize(x)

@@ -22,6 +22,7 @@ from flax import nnx
 from jax import lax
 
 from .mlp import MLP, torch_linear
+from .pool import max_pool
 
 
 def _sq_dist(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -174,17 +175,6 @@ def point_conv_first_linear(
     return per_edge - (pos_tgt @ w_p)[..., None, :] + bias
 
 
-def masked_max(h: jax.Array, valid: jax.Array, axis: int) -> jax.Array:
-    """Max over ``axis`` of ``h`` (..., F) where ``valid`` (h.shape[:-1]); 0 where nothing is valid.
-
-    PyG's scatter-max fills empty targets with 0; every PointConv target has its self-loop, so that
-    case only arises for padded rows.
-    """
-    neg = jnp.asarray(-jnp.inf, h.dtype)
-    out = jnp.max(jnp.where(valid[..., None], h, neg), axis=axis)
-    return jnp.where(jnp.isneginf(out), jnp.zeros_like(out), out)
-
-
 # ----------------------------------------------------------------------------- network
 
 
@@ -299,7 +289,7 @@ class SetAbstraction(nnx.Module):
             ).reshape(h.shape[:-1] + (-1,))
         else:
             h = _mlp_rest(local_nn, h, None, False)
-        return masked_max(h, valid, axis=-2), pos_t
+        return max_pool(h, valid, axis=-2), pos_t
 
 
 class GlobalAbstraction(nnx.Module):
@@ -319,7 +309,7 @@ class GlobalAbstraction(nnx.Module):
             h = h.reshape(g, o, s, -1)
         else:
             h = self.mlp(h)
-        return jnp.max(h, axis=-2)
+        return max_pool(h, axis=-2)
 
 
 def random_fps_start(key: jax.Array, object_shape: tuple[int, ...], num_points: int, ratio: float = 0.5):
@@ -455,7 +445,6 @@ __all__ = [
     "PointNet2",
     "SetAbstraction",
     "farthest_point_sample",
-    "masked_max",
     "num_fps_samples",
     "point_conv_first_linear",
     "point_conv_neighbors",
