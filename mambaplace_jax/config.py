@@ -70,6 +70,10 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
             intra_heads=4,
             inter_layers=1,
             inter_heads=4,
+            # mambaplace (TAM) switches; defaults from the ablation in RESULTS.md
+            tam_mamba=True,  # the residual Mamba block over the 6 sentence vectors
+            tam_residual_attention=False,  # x + layer(x) around the sentence layer (HTM, release)
+            tam_head="none",  # output MLP: none | per_hint (before the max) | after_pool
         )),
         # Mamba-1 mixers (TAM, PCM, CCAM, the release's object block)
         mamba=ml_collections.ConfigDict(dict(d_state=8 if tiny else 16, d_conv=4, expand=2)),
@@ -79,11 +83,13 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
             headdim=16 if tiny else (64 if paper else 32))),
         cell=ml_collections.ConfigDict(dict(
             pcm_blocks=2,  # mambaplace: residual Mamba blocks over the objects of a cell
+            pcm_residual=True,  # x + Mamba(LN(x)) (the paper); false: Mamba(LN(x)) (the release)
             transformer_layers=2, heads=4, ff_dim=2 * d_coarse,  # text2loc
         )),
         fine=ml_collections.ConfigDict(dict(
             decoder_layers=2, heads=4, ff_dim=4 * d_fine,
             mamba_blocks=2,  # CCAM: Mamba blocks between the cascaded cross-attention layers
+            fusion="",  # empty: the family's own (ccat | ccam | ccam_release)
         )),
     ))
 
@@ -104,6 +110,10 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
             lr_gamma=1.0, offset_weight=5.0, weight_decay=0.0,
             checkpoint_every=5 if tiny else 100,
             pmc_prob=0.5 if paper else 0.0, pmc_threshold=0.4, pmc_count_threshold=1,
+            # "stored": the cell's stored object order, as evaluation sees it. "matched_first"
+            # (the reference's training loader) puts the hint-matched objects first in hint order,
+            # which leaks the ground-truth matching to order-sensitive (Mamba) fusion.
+            object_order="stored",
         )),
         pointnet_checkpoint="",  # a work dir of `--stage pointnet`; empty: PointNet from scratch
         keep_checkpoints=2,

@@ -308,7 +308,7 @@ def test_pmc_picks_only_neighbours_satisfying_the_thresholds(ds, sd, tok, count_
                                                              threshold):
     it = BatchIterator(sd, "fine", 8, seed=5, shuffle=True, augment=True, tokenizer=tok,
                        num_points=P, pmc_prob=1.0, count_threshold=count_threshold,
-                       pmc_threshold=threshold)
+                       pmc_threshold=threshold, fine_order="matched_first")
     valid = {q: _valid_neighbours(ds, sd, q, count_threshold, threshold)
              for q in range(sd.num_poses)}
     assert any(valid.values()) and not all(valid.values())

@@ -51,3 +51,35 @@ def test_retrieval_and_localization_recall():
     same = np.array([[True, True], [True, False]])
     loc = metrics.localization_recall(pred, pose, same, ks=(1, 2), threshs=(3, 5))
     assert loc == {"1": {"3": 0.5, "5": 0.5}, "2": {"3": 0.5, "5": 0.5}}
+
+
+def test_embedding_diagnostics_against_direct_formulas():
+    rng = np.random.default_rng(0)
+    t = rng.normal(size=(7, 5))
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    c = rng.normal(size=(4, 5))
+    c /= np.linalg.norm(c, axis=1, keepdims=True)
+    gt = np.array([0, 1, 2, 3, 0, 1, 2])
+    d = metrics.embedding_diagnostics(t, c, gt)
+    cos = t @ t.T
+    np.testing.assert_allclose(d["text_cos"], cos[~np.eye(7, dtype=bool)].mean(), rtol=1e-12)
+    np.testing.assert_allclose(d["pos_cos"], np.mean([t[i] @ c[gt[i]] for i in range(7)]),
+                               rtol=1e-12)
+    lam = np.linalg.eigvalsh(np.cov(t.T))
+    np.testing.assert_allclose(d["text_pr"], lam.sum() ** 2 / (lam ** 2).sum(), rtol=1e-9)
+    # participation ratio: the 6 corners of a simplex span 5 equal directions -> 5; a line -> 1
+    np.testing.assert_allclose(metrics.participation_ratio(np.eye(6)), 5.0)
+    np.testing.assert_allclose(metrics.participation_ratio(np.outer(np.arange(5.0), [1, 2, 3])),
+                               1.0)
+
+
+def test_scene_retrieval_recall_ranks_only_the_query_scene():
+    cells = np.array([[1.0, 0.0], [0.0, 1.0], [0.9, 0.1], [0.7, 0.7]])
+    cell_scene = np.array([0, 0, 1, 1])
+    texts = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    # query 0 (scene 0, true cell 1): cell 0 beats it -> rank 1; in-scene R@1 misses, R@2 hits.
+    # query 1 (scene 1, true cell 2): cell 0 (scene 0) scores higher but is not in the scene.
+    # query 2 (scene 1, true cell 2): cell 3 beats it -> rank 1.
+    args = (texts, cells, np.array([1, 2, 2]), np.array([0, 1, 1]), cell_scene)
+    assert metrics.scene_retrieval_recall(*args, k=1) == 1 / 3
+    assert metrics.scene_retrieval_recall(*args, k=2) == 1.0

@@ -122,6 +122,11 @@ def test_sigkilled_run_resumes_to_identical_parameters(tiny_city, tmp_path):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     rows = [json.loads(line) for line in (killed / "metrics.jsonl").read_text().splitlines()]
     assert {"step", "stage", "loss"} <= set(rows[0])
+    val = [r for r in rows if r.get("split") == "val"]
+    diagnostics = {"val_r5", "val_pos_cos", "val_text_cos", "val_text_pr", "val_cell_pr",
+                   "train_scene_r5"}
+    assert val and all(diagnostics <= set(r) for r in val)
+    assert all(0 <= r["train_scene_r5"] <= 1 and -1 <= r["val_pos_cos"] <= 1 for r in val)
 
 
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tiny_city, tmp_path, monkeypatch):
@@ -212,3 +217,33 @@ def test_t5_directory_without_weights_is_one_line_exit_2(tiny_city, tmp_path):
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and str(empty) in err[0], err
     assert not any((tmp_path / "w").iterdir()) if (tmp_path / "w").exists() else True
+
+
+@pytest.mark.parametrize("family", ["mambaplace", "text2loc"])
+def test_fine_training_sees_the_evaluation_object_order(tiny_city, tmp_path, family):
+    """Fine training must not show the ground-truth matching through the object order: every
+    training item has exactly the object slots the evaluation pipeline builds for that pose in its
+    best cell (stored order, first ``max_objects_fine``)."""
+    from mambaplace_jax.data import batching, text
+
+    config, it, *_ = _setup(tiny_city, tmp_path, "fine", family)
+    assert config.train.fine.object_order == "stored" and it.pmc_prob == 0.0
+    train = it.data
+    tok = loop.load_tokenizer(tmp_path, train)
+    tokens = text.HintTokens.from_tokenizer(tok, config.data.token_len)
+    seen, reordered = 0, 0
+    for _ in range(it.batches_per_epoch):
+        b = next(it)
+        poses = b["pose_index"].astype(np.int64)
+        ref = batching.fine_batch(train, poses, b["valid"], np.random.default_rng(0), tokens=tokens,
+                                  num_points=config.data.num_points,
+                                  max_objects=config.data.max_objects_fine,
+                                  cells=train.pose_cell[poses], order="stored")
+        np.testing.assert_array_equal(b["object_index"], ref["object_index"])
+        leak = batching.fine_batch(train, poses, b["valid"], np.random.default_rng(0),
+                                   tokens=tokens, num_points=config.data.num_points,
+                                   max_objects=config.data.max_objects_fine, order="matched_first")
+        reordered += int((leak["object_index"] != b["object_index"]).any(axis=1).sum())
+        seen += len(poses)
+    assert seen >= train.num_poses - it.batch_size
+    assert reordered > 0  # the test can tell the two orders apart on this city

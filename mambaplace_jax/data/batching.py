@@ -40,10 +40,11 @@ Query block (kinds "coarse", "fine"; hints in the order shown to the model)::
 
 Kinds:
   "coarse": each pose with its best cell, objects in stored order (first 28, reference B.4).
-  "fine": each pose with its best cell (or a PMC neighbour), objects ordered ``matched_first``
-    (matched hint objects in hint order, then the remaining ones in stored order; reference B.6
-    training and also the reference's validation loader) or ``stored`` (reference top-k
-    evaluation), first 16. For top-k evaluation use ``fine_batch`` with explicit cells.
+  "fine": each pose with its best cell (or a PMC neighbour), objects in ``stored`` order (as the
+    reference's top-k evaluation; our training default too) or ``matched_first`` (matched hint
+    objects in hint order, then the rest in stored order: the reference's training and
+    validation loaders, which show the ground-truth matching through the order), first 16. For
+    top-k evaluation use ``fine_batch`` with explicit cells.
   "cells": the database; every cell of the split in order, object block only.
   "objects" (PointNet pretraining, reference C.3): every object of the split, keys
     ``xyz``/``rgb`` (B, P, 3) float32, ``object_label``/``object_color_label``/``object_index``
@@ -343,7 +344,9 @@ class BatchIterator:
       max_objects: M (default 28 coarse / cells, 16 fine).
       drop_last: drop the last partial batch instead of padding it with ``valid`` False rows.
       num_epochs: stop after this many epochs (None: forever).
-      fine_order: "matched_first" | "stored" (default: matched_first when ``augment``, else stored).
+      fine_order: "stored" (default: the order evaluation sees) | "matched_first" (the reference's
+        training order: hint-matched objects first, which leaks the matching to order-sensitive
+        models).
       pmc_threshold, count_threshold, pmc_tol: PMC settings (reference 0.4, 1, 1e-7).
       reference_pad_objects: fill padding slots with reference "pad" objects.
     """
@@ -371,7 +374,7 @@ class BatchIterator:
         self.shuffle_hints = coarse_aug if shuffle_hints is None else bool(shuffle_hints)
         self.flip = coarse_aug if flip is None else bool(flip)
         self.pmc_prob = (0.5 if fine_aug else 0.0) if pmc_prob is None else float(pmc_prob)
-        self.fine_order = fine_order or ("matched_first" if augment else "stored")
+        self.fine_order = fine_order or "stored"
         self.pmc = (PMC(data, threshold=pmc_threshold, count_threshold=count_threshold, tol=pmc_tol)
                     if kind == "fine" and self.pmc_prob > 0 else None)
         self.tokens = None

@@ -7,7 +7,7 @@ from typing import Callable, Optional
 import jax
 import numpy as np
 
-from mambaplace_jax.data import batching
+from mambaplace_jax.data import batching, text
 from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.eval import metrics
 from mambaplace_jax.train import steps
@@ -60,19 +60,42 @@ def embed_cells(enc: Encoder, data: SplitData, config, *, seed: int = 0) -> np.n
     return np.concatenate([enc.encode_cells(b, mesh)[b["valid"]] for b in _iterate(it, None)])
 
 
+def embed_texts(enc: Encoder, data: SplitData, config, tokenizer, poses: np.ndarray, *,
+                features: Optional[Callable] = None) -> np.ndarray:
+    """Text embeddings (N, D) of the given poses (N,) of the split, unaugmented, in order."""
+    bs = config.eval.batch_size
+    mesh = data_mesh(bs)
+    tokens = text.HintTokens.from_tokenizer(tokenizer, config.data.token_len)
+    poses = np.asarray(poses, np.int64)
+    out = []
+    for s in range(0, len(poses), bs):
+        idx = np.arange(s, s + bs)
+        valid = idx < len(poses)
+        b = batching.coarse_batch(data, poses[np.where(valid, idx, s)], valid,
+                                  np.random.default_rng([s]), tokens=tokens,
+                                  num_points=config.data.num_points,
+                                  max_objects=config.data.max_objects_coarse)
+        b = features(b) if features is not None else b
+        out.append(enc.encode_text(b, mesh)[valid])
+    return np.concatenate(out) if out else np.zeros((0, 0), np.float32)
+
+
 def embed_split(enc: Encoder, data: SplitData, config, tokenizer, *,
                 features: Optional[Callable] = None, seed: int = 0):
     """Cell embeddings (C, D) of every cell and text embeddings (Q, D) of every pose, in order."""
-    bs = config.eval.batch_size
-    mesh = data_mesh(bs)
-    common = dict(seed=seed, num_points=config.data.num_points,
-                  max_objects=config.data.max_objects_coarse)
     cells = embed_cells(enc, data, config, seed=seed)
-    texts = []
-    for b in _iterate(batching.BatchIterator(data, "coarse", bs, tokenizer=tokenizer,
-                                             max_tokens=config.data.token_len, **common), features):
-        texts.append(enc.encode_text(b, mesh)[b["valid"]])
-    return cells, np.concatenate(texts)
+    return cells, embed_texts(enc, data, config, tokenizer, np.arange(data.num_poses),
+                              features=features)
+
+
+def scene_recall(enc: Encoder, data: SplitData, config, tokenizer, poses: np.ndarray, *,
+                 k: int = 5, features: Optional[Callable] = None) -> float:
+    """R@k of the given poses ranked against the cells of their own scene (e.g. a fixed sample
+    of the training split: does the model rank the map it is trained on?)."""
+    cells = embed_cells(enc, data, config)
+    texts = embed_texts(enc, data, config, tokenizer, poses, features=features)
+    return metrics.scene_retrieval_recall(texts, cells, data.pose_cell[poses],
+                                          data.pose_scene[poses], data.cell_scene, k)
 
 
 def evaluate_retrieval(enc: Encoder, data: SplitData, config, tokenizer, *,

@@ -30,6 +30,7 @@ from mambaplace_jax.data import batching, store, text
 from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.errors import UserError
 from mambaplace_jax.eval import embed
+from mambaplace_jax.eval import metrics as embed_metrics
 from mambaplace_jax.models import ModelConfig, build_model
 from mambaplace_jax.train import steps
 from mambaplace_jax.train.checkpointing import Checkpointer
@@ -127,7 +128,7 @@ def make_iterator(stage: str, data: SplitData, config, tokenizer, *, train: bool
         kw.update(shuffle_hints=tc.shuffle_hints, flip=tc.flip_poses)
     if train and kind == "fine":
         kw.update(pmc_prob=tc.pmc_prob, pmc_threshold=tc.pmc_threshold,
-                  count_threshold=tc.pmc_count_threshold, fine_order="matched_first")
+                  count_threshold=tc.pmc_count_threshold, fine_order=tc.object_order)
     return batching.BatchIterator(data, kind, batch_size, **kw)
 
 
@@ -197,18 +198,30 @@ def load_pointnet_into(model: nnx.Module, pointnet_workdir: str, config, *, log=
 
 # ----------------------------------------------------------------------------- evaluation
 
+# Training poses whose in-scene R@5 the coarse validation reports (a fixed sample per run).
+TRAIN_DIAGNOSTIC_POSES = 256
+
+
 class Validator:
     """The stage's validation metrics (names prefixed ``val_``) of a state.
 
+    Coarse adds embedding diagnostics (``metrics.embedding_diagnostics`` on the val split:
+    ``val_pos_cos``, ``val_text_cos``, ``val_text_pr``, ``val_cell_pr``) and ``train_scene_r5``,
+    the R@5 of a fixed sample of training poses among the cells of their scene, so a run that
+    fits the in-batch loss without ranking the map shows it while it trains.
     Built once per run, so its jitted functions compile once, not at every epoch.
     """
 
     def __init__(self, stage: str, graphdef, val: SplitData, config, tokenizer,
-                 features: Optional[HintFeatures]):
+                 features: Optional[HintFeatures], train: Optional[SplitData] = None):
         self.stage, self.val, self.config, self.tokenizer = stage, val, config, tokenizer
-        self.features = features
+        self.features, self.train = features, train
         self.encoder = embed.Encoder(graphdef, None, None) if stage == "coarse" else None
         self.eval_step = jax.jit(steps.make_eval_step(graphdef, make_stage(stage, config)))
+        if train is not None:
+            n = min(TRAIN_DIAGNOSTIC_POSES, train.num_poses)
+            self.train_poses = np.sort(np.random.default_rng(config.seed).choice(
+                train.num_poses, n, replace=False))
 
     def __call__(self, state: steps.TrainState) -> dict[str, float]:
         config = self.config
@@ -216,7 +229,14 @@ class Validator:
             self.encoder.params, self.encoder.rest = state.params, state.rest
             res = embed.evaluate_retrieval(self.encoder, self.val, config, self.tokenizer,
                                            features=self.features)
-            return {f"val_r{k}": v for k, v in res["retrieval_recall"].items()}
+            out = {f"val_r{k}": v for k, v in res["retrieval_recall"].items()}
+            out.update({f"val_{k}": v for k, v in embed_metrics.embedding_diagnostics(
+                res["text_emb"], res["cell_emb"], self.val.pose_cell).items()})
+            if self.train is not None:
+                out["train_scene_r5"] = embed.scene_recall(
+                    self.encoder, self.train, config, self.tokenizer, self.train_poses, k=5,
+                    features=self.features)
+            return out
         it = make_iterator(self.stage, self.val, config, self.tokenizer, train=False,
                            batch_size=config.eval.batch_size, seed=config.seed)
         mesh = data_mesh(config.eval.batch_size)
@@ -299,7 +319,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
         total = min(total, config.train.max_steps)
     warmup_steps = it.batches_per_epoch * tc.get("warmup_epochs", 0)
     metrics_log = MetricsLog(workdir)
-    validator = Validator(stage, graphdef, val_data, config, tokenizer, features)
+    validator = Validator(stage, graphdef, val_data, config, tokenizer, features,
+                          train=train_data if stage == "coarse" else None)
     source = batching.Prefetch(it, depth=config.data.prefetch) if config.data.prefetch else it
     log(f"training {config.model.family} {stage} on {data_dir} -> {workdir} "
         f"({total} steps, batch {tc.batch_size}, {mesh.devices.size} device(s))")

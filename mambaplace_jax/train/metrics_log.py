@@ -56,19 +56,21 @@ def plot_curves(rows: list[dict], out_png: str | os.PathLike, *, stage: str) -> 
     rows = [r for r in rows if r.get("stage") == stage]
     train = [r for r in rows if r.get("split", "train") == "train" and "loss" in r]
     val = [r for r in rows if r.get("split") == "val"]
-    val_keys = sorted({k for r in val for k, v in r.items()
-                       if isinstance(v, (int, float)) and k not in ("step", "epoch")})
-    fig, axes = plt.subplots(1, 1 + bool(val_keys), figsize=(11 if val_keys else 6, 4),
-                             squeeze=False)
+    keys = sorted({k for r in val for k, v in r.items()
+                   if isinstance(v, (int, float)) and k not in ("step", "epoch")})
+    # participation ratios count dimensions: their own panel, off the [0, 1] scale
+    panels = [(title, ks) for title, ks in (
+        ("validation", [k for k in keys if not k.endswith("_pr")]),
+        ("participation ratio", [k for k in keys if k.endswith("_pr")])) if ks]
+    fig, axes = plt.subplots(1, 1 + len(panels), figsize=(6 + 5 * len(panels), 4), squeeze=False)
     ax = axes[0, 0]
     ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8)
     ax.set(xlabel="step", ylabel="train loss", title=f"{stage}: training loss")
-    if val_keys:
-        ax = axes[0, 1]
-        for k in val_keys:
+    for ax, (title, ks) in zip(axes[0, 1:], panels):
+        for k in ks:
             ax.plot([r["step"] for r in val if k in r], [r[k] for r in val if k in r], marker="o",
                     label=k)
-        ax.set(xlabel="step", title=f"{stage}: validation")
+        ax.set(xlabel="step", title=f"{stage}: {title}")
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out_png, dpi=110)
