@@ -71,6 +71,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Subcommands that only read and write data: any OS error or running out of memory is about the
+# user's files (a disk, a folder, a file too large for the machine), never a bug to trace back.
+DATA_COMMANDS = frozenset({"make-synthetic", "import-kitti360pose", "data-stats"})
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from mambaplace_jax.data.store import DataError  # light: numpy only
@@ -79,6 +84,12 @@ def main(argv=None) -> int:
         rc = args.run(args)
     except (UserError, DataError, FileNotFoundError, FileExistsError, PermissionError) as e:
         print(f"mambaplace {args.command}: error: {one_line(e)}", file=sys.stderr)
+        return 2
+    except (OSError, MemoryError) as e:
+        if args.command not in DATA_COMMANDS:
+            raise
+        what = "out of memory" if isinstance(e, MemoryError) else type(e).__name__
+        print(f"mambaplace {args.command}: error: {what}: {one_line(e)}", file=sys.stderr)
         return 2
     return int(rc or 0)
 

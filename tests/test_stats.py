@@ -81,3 +81,15 @@ def test_cli_json_and_table(root, capsys):
 def test_cli_errors(tmp_path, capsys):
     assert cli.main(["data-stats", str(tmp_path)]) == 2
     assert "no manifest" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("error", [OSError(5, "Input/output error"), MemoryError()])
+def test_cli_os_and_memory_errors_are_one_line(root, capsys, monkeypatch, error):
+    def fail(*a, **k):
+        raise error
+
+    monkeypatch.setattr(store, "load_dataset", fail)
+    assert cli.main(["data-stats", str(root)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("mambaplace data-stats: error: ")
+    assert ("Input/output error" if isinstance(error, OSError) else "out of memory") in err

@@ -13,6 +13,13 @@ present, type, shape), then ``store.validate`` runs the array-level checks, and
 pose index in the pickle) and the field; with ``skip_invalid`` bad records are dropped and counted
 instead (poses whose best cell was dropped go too, counted as poses).
 
+Bounded work: the unpickler bounds what a file may expand to (``unpickle.MAX_EXPANSION``,
+``unpickle.MAX_BUFFER_BYTES``), and the converter checks the counts below before it walks or copies
+anything, so a file cannot ask for unbounded time or memory; running out of memory anyway is a
+one-line ``DataError``. Every categorical field (class label, colour word, direction, best cell,
+matched object) is checked against its full range, and integers against the store's dtype, so
+nothing is silently wrapped or re-mapped.
+
 Leniency, where the released data may differ from the newest preparation code: extra attributes are
 ignored; a missing or ``None`` ``described_by`` becomes ``"unknown"``; matched hints without
 ``best_offset_center`` / ``best_offset_closest`` (older ``DescriptionBestCell.from_matched``) get
@@ -34,8 +41,30 @@ from mambaplace_jax.data import scene as sm
 from mambaplace_jax.data import store
 from mambaplace_jax.data import unpickle
 from mambaplace_jax.data.store import DataError
+from mambaplace_jax.errors import UserError
 
 _MISSING = object()
+
+# Import limits, checked before a record is walked. KITTI360Pose (reference A.1-A.3; the
+# released files are not in this repository, so these are the published sizes, not measurements)
+# has 9 scenes with ~43k poses in all and cells per scene in the thousands; a cell holds at most a
+# few hundred objects, an object (cropped to its 30 m cell) of the order of 10^5 points, and a pose
+# exactly NUM_HINTS (6) hints. The limits are 10-100x those numbers, so real data passes, while a
+# file cannot make the import walk or copy without bound (see also unpickle.MAX_EXPANSION).
+MAX_CELLS_PER_SCENE = 100_000
+MAX_POSES_PER_SCENE = 1_000_000
+MAX_OBJECTS_PER_CELL = 10_000
+MAX_POINTS_PER_OBJECT = 10_000_000
+MAX_POINTS_PER_SCENE = 500_000_000
+MAX_DIRECTION_JSON_BYTES = 64 << 20  # direction/<scene>.json: a few hundred bytes per cell
+_SKIP_HINT = "; pass --skip-invalid to drop bad records"
+# Integer fields -> the store dtype they must fit (values outside would wrap silently).
+_INT32 = (-(1 << 31), (1 << 31) - 1)
+_INT64 = (-(1 << 63), (1 << 63) - 1)
+
+
+class SourceLayoutError(UserError, FileNotFoundError):
+    """The source folder lacks what a released KITTI360Pose folder holds."""
 
 
 class _FieldError(Exception):
@@ -84,15 +113,21 @@ def _get(obj, name: str, prefix: str = ""):
     return v
 
 
-def _int(v, field: str) -> int:
+def _int(v, field: str, bounds: tuple[int, int] = _INT64) -> int:
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
         raise _FieldError(field, f"expected an integer, got {type(v).__name__}")
-    return int(v)
+    v = int(v)
+    if not bounds[0] <= v <= bounds[1]:
+        raise _FieldError(field, f"{v if abs(v) < 10 ** 30 else 'a huge integer'} is outside "
+                                 f"[{bounds[0]}, {bounds[1]}]")
+    return v
 
 
 def _str(v, field: str) -> str:
     if not isinstance(v, str):
         raise _FieldError(field, f"expected a string, got {type(v).__name__}")
+    if "\x00" in v:
+        raise _FieldError(field, "contains a NUL character")
     return str(v)
 
 
@@ -107,7 +142,10 @@ def _float(v, field: str) -> float:
         v = v[()]
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
         raise _FieldError(field, f"expected a number, got {type(v).__name__}")
-    return float(v)
+    try:
+        return float(v)
+    except OverflowError:
+        raise _FieldError(field, "number too large for a float") from None
 
 
 def _array(v, shape: tuple[Optional[int], ...], field: str, dtype=np.float64) -> np.ndarray:
@@ -115,14 +153,19 @@ def _array(v, shape: tuple[Optional[int], ...], field: str, dtype=np.float64) ->
     if not isinstance(v, (np.ndarray, list, tuple)):
         raise _FieldError(field, f"expected an array of shape {_shape_str(shape)}, "
                                  f"got {type(v).__name__}")
+    if not isinstance(v, np.ndarray) and len(v) > MAX_POINTS_PER_OBJECT:
+        raise _FieldError(field, f"{len(v)} rows (the limit is {MAX_POINTS_PER_OBJECT})")
     try:
         arr = np.asarray(v)
-    except ValueError as e:
-        raise _FieldError(field, f"not a regular array: {e}") from None
+    except (ValueError, TypeError, OverflowError, RecursionError) as e:
+        raise _FieldError(field, f"not a regular array: {' '.join(str(e).split())[:120]}") from None
     if arr.dtype.kind not in "fiu":
         raise _FieldError(field, f"expected numbers, got dtype {arr.dtype}")
     if arr.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, arr.shape)):
         raise _FieldError(field, f"expected shape {_shape_str(shape)}, got {arr.shape}")
+    if arr.ndim and len(arr) > MAX_POINTS_PER_OBJECT:
+        raise _FieldError(field, f"{len(arr)} points (the limit is MAX_POINTS_PER_OBJECT = "
+                                 f"{MAX_POINTS_PER_OBJECT})")
     return arr.astype(dtype)
 
 
@@ -146,9 +189,13 @@ def _instance(v, classes: tuple[type, ...], field: str):
     return v
 
 
-def _list(v, field: str) -> list:
+def _list(v, field: str, limit: Optional[int] = None, exact: Optional[int] = None) -> list:
     if not isinstance(v, (list, tuple)):
         raise _FieldError(field, f"expected a list, got {type(v).__name__}")
+    if exact is not None and len(v) != exact:
+        raise _FieldError(field, f"expected {exact} hints, got {len(v)}")
+    if limit is not None and len(v) > limit:
+        raise _FieldError(field, f"{len(v)} entries (the limit is {limit})")
     return list(v)
 
 
@@ -161,7 +208,7 @@ def convert_object(o, prefix: str) -> sm.Object3D:
     rgb = _array(_get(o, "rgb", prefix), (None, 3), prefix + "rgb", np.float32)
     if len(rgb) != len(xyz):
         raise _FieldError(prefix + "rgb", f"{len(rgb)} colours for {len(xyz)} points")
-    return sm.Object3D(id=_int(_get(o, "id", prefix), prefix + "id"),
+    return sm.Object3D(id=_int(_get(o, "id", prefix), prefix + "id", _INT32),
                        instance_id=_int(_get(o, "instance_id", prefix), prefix + "instance_id"),
                        label=_str(_get(o, "label", prefix), prefix + "label"), xyz=xyz, rgb=rgb)
 
@@ -175,7 +222,7 @@ def convert_cell(c, scene_short: str) -> sm.Cell:
         raise _FieldError("scene_name", f"{scene_name!r} does not match the file's scene "
                                         f"{scene_short!r}")
     objects = [convert_object(o, f"objects[{i}].")
-               for i, o in enumerate(_list(_get(c, "objects"), "objects"))]
+               for i, o in enumerate(_list(_get(c, "objects"), "objects", MAX_OBJECTS_PER_CELL))]
     return sm.Cell(id=cid, scene_name=scene_short, objects=objects,
                    bbox_w=_array(_get(c, "bbox_w"), (6,), "bbox_w"),
                    cell_size=_float(_get(c, "cell_size"), "cell_size"))
@@ -200,7 +247,7 @@ def convert_hint(d, prefix: str) -> tuple[sm.Hint, bool]:
         closest_point=vec("closest_point", 2), is_matched=matched)
     filled = False
     if matched:
-        h.object_id = _int(_get(d, "object_id", prefix), prefix + "object_id")
+        h.object_id = _int(_get(d, "object_id", prefix), prefix + "object_id", _INT32)
         has_best = [getattr(d, k, None) is not None for k in ("best_offset_center",
                                                               "best_offset_closest")]
         if all(has_best):
@@ -223,7 +270,8 @@ def convert_pose(p, scene_short: str) -> tuple[sm.Pose, int]:
         raise _FieldError("scene_name", f"{scene_name!r} does not match the file's scene "
                                         f"{scene_short!r}")
     hints = [convert_hint(d, f"descriptions[{k}].")
-             for k, d in enumerate(_list(_get(p, "descriptions"), "descriptions"))]
+             for k, d in enumerate(_list(_get(p, "descriptions"), "descriptions",
+                                         exact=sm.NUM_HINTS))]
     described_by = getattr(p, "described_by", None)
     described_by = ("unknown" if described_by is None else
                     _fits(_str(described_by, "described_by"), "pose_described_by", "described_by"))
@@ -236,11 +284,14 @@ def convert_pose(p, scene_short: str) -> tuple[sm.Pose, int]:
 
 # ----------------------------------------------------------------------------- files
 
-def _load_list(path: Path, what: str) -> list:
+def _load_list(path: Path, what: str, limit: int) -> list:
     data = unpickle.restricted_load(path)
     if not isinstance(data, (list, tuple)):
         raise DataError(str(path), "file", what,
                         f"expected a list of {what} records, got {type(data).__name__}")
+    if len(data) > limit:
+        raise DataError(str(path), "file", what,
+                        f"{len(data)} {what} records; the import limit per scene is {limit}")
     return list(data)
 
 
@@ -248,9 +299,16 @@ def _load_neighbors(path: Path, cell_ids: set[str], skip_invalid: bool
                     ) -> tuple[dict[str, dict[str, Optional[str]]], int]:
     """A ``direction/<scene>.json`` table -> (neighbours, dropped links); unknown ids are errors."""
     try:
+        size = path.stat().st_size
+        if size > MAX_DIRECTION_JSON_BYTES:
+            raise DataError(str(path), "file", "json", f"{size} bytes; the import limit is "
+                            f"{MAX_DIRECTION_JSON_BYTES} (a few hundred bytes per cell)")
         table = json.loads(path.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataError(str(path), "file", "json", f"corrupt JSON: {e}") from None
+    except OSError as e:
+        raise DataError(str(path), "file", "read", f"cannot read: {e.strerror or e}") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, int digits
+        raise DataError(str(path), "file", "json",
+                        f"corrupt JSON: {' '.join(str(e).split())[:200]}") from None
     if not isinstance(table, dict):
         raise DataError(str(path), "file", "json",
                         f"expected an object cell id -> neighbours, got {type(table).__name__}")
@@ -259,8 +317,7 @@ def _load_neighbors(path: Path, cell_ids: set[str], skip_invalid: bool
     for cid, dirs in table.items():
         def bad(field, msg):
             if not skip_invalid:
-                raise DataError(str(path), f"cell {cid}", field,
-                                msg + "; pass --skip-invalid to drop bad records")
+                raise DataError(str(path), f"cell {cid}", field, msg + _SKIP_HINT)
         if not isinstance(dirs, dict):
             bad("neighbors", f"expected an object direction -> cell id, got {type(dirs).__name__}")
             dropped += 1
@@ -287,9 +344,10 @@ def _records(items: list, path: Path, kind: str, convert, skip_invalid: bool,
              report: SceneReport) -> list:
     """Convert each record, raising a DataError that names it or (skip_invalid) counting it."""
     out = []
+    points = 0
     for i, item in enumerate(items):
         try:
-            out.append(convert(item))
+            rec = convert(item)
         except _FieldError as e:
             if skip_invalid:
                 report.dropped[f"{kind}s"] += 1
@@ -298,8 +356,14 @@ def _records(items: list, path: Path, kind: str, convert, skip_invalid: bool,
                 record = f"cell {item.id}"
             else:
                 record = f"{kind} {i}"
-            raise DataError(str(path), record, e.field,
-                            e.message + "; pass --skip-invalid to drop bad records") from None
+            raise DataError(str(path), record, e.field, e.message + _SKIP_HINT) from None
+        if kind == "cell":
+            points += sum(len(o.xyz) for o in rec.objects)
+            if points > MAX_POINTS_PER_SCENE:
+                raise DataError(str(path), f"cell {rec.id}", "objects",
+                                f"more than {MAX_POINTS_PER_SCENE} points in the scene's cells "
+                                "(MAX_POINTS_PER_SCENE)")
+        out.append(rec)
     return out
 
 
@@ -309,17 +373,17 @@ def scene_files(src: str | Path) -> list[tuple[str, Path, Path, Optional[Path]]]
     cells_dir, poses_dir, dir_dir = src / "cells", src / "poses", src / "direction"
     for d in (cells_dir, poses_dir):
         if not d.is_dir():
-            raise FileNotFoundError(f"{d} not found: {src} should hold cells/, poses/ and "
+            raise SourceLayoutError(f"{d} not found: {src} should hold cells/, poses/ and "
                                     "optionally direction/ (the released KITTI360Pose folder)")
     cell_scenes = {p.stem for p in cells_dir.glob("*.pkl")}
     pose_scenes = {p.stem for p in poses_dir.glob("*.pkl")}
     if not cell_scenes:
-        raise FileNotFoundError(f"{cells_dir} holds no <scene>.pkl files")
+        raise SourceLayoutError(f"{cells_dir} holds no <scene>.pkl files")
     for missing, have, d in ((pose_scenes - cell_scenes, "poses", cells_dir),
                              (cell_scenes - pose_scenes, "cells", poses_dir)):
         if missing:
             name = sorted(missing)[0]
-            raise FileNotFoundError(f"{d / (name + '.pkl')} not found (the scene has {have})")
+            raise SourceLayoutError(f"{d / (name + '.pkl')} not found (the scene has {have})")
     out = []
     for name in sorted(cell_scenes):
         try:
@@ -335,10 +399,19 @@ def scene_files(src: str | Path) -> list[tuple[str, Path, Path, Optional[Path]]]
 def convert_scene(name: str, cells_path: Path, poses_path: Path, dir_path: Optional[Path], *,
                   skip_invalid: bool = False) -> tuple[dict[str, np.ndarray], SceneReport]:
     """Read and check one scene's files; return validated store arrays and its report."""
+    try:
+        return _convert_scene(name, cells_path, poses_path, dir_path, skip_invalid)
+    except MemoryError:
+        raise DataError(f"{cells_path}, {poses_path}", f"scene {name}", "memory",
+                        "out of memory while converting the scene") from None
+
+
+def _convert_scene(name: str, cells_path: Path, poses_path: Path, dir_path: Optional[Path],
+                   skip_invalid: bool) -> tuple[dict[str, np.ndarray], SceneReport]:
     short = sm.short_scene_name(name)
     report = SceneReport(name=name, split=sm.split_of_scene(name))
-    raw_cells = _load_list(cells_path, "Cell")
-    raw_poses = _load_list(poses_path, "Pose")
+    raw_cells = _load_list(cells_path, "Cell", MAX_CELLS_PER_SCENE)
+    raw_poses = _load_list(poses_path, "Pose", MAX_POSES_PER_SCENE)
     cells = _records(raw_cells, cells_path, "cell", lambda c: convert_cell(c, short),
                      skip_invalid, report)
     converted = _records(raw_poses, poses_path, "pose", lambda p: convert_pose(p, short),
@@ -359,9 +432,9 @@ def convert_scene(name: str, cells_path: Path, poses_path: Path, dir_path: Optio
             p = problems[0]
             more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
             raise DataError(str(cells_path if p.kind == "cell" else poses_path), p.record,
-                            p.field, p.message + more + "; pass --skip-invalid to drop bad records")
+                            p.field, p.message + more + _SKIP_HINT)
     arrays, dropped = store.validate(arrays, f"{cells_path}, {poses_path}",
-                                     skip_invalid=skip_invalid)
+                                     skip_invalid=skip_invalid, hint=_SKIP_HINT)
     report.dropped["cells"] += dropped["cells"]
     report.dropped["poses"] += dropped["poses"]
     report.cells, report.poses = len(arrays["cell_id"]), len(arrays["pose"])
@@ -380,7 +453,9 @@ def import_kitti360pose(src: str | Path, out: str | Path, *, skip_invalid: bool 
 
     Raises:
         DataError: a bad file or record (names the file, the record and the field).
-        FileNotFoundError / FileExistsError: missing source folders, or ``out`` exists.
+        SourceLayoutError (a FileNotFoundError): missing source folders or files.
+        store.OutputError (a FileExistsError): ``out`` exists (without ``overwrite``), or is not
+            a dataset of ours, a file or a link (never replaced).
     """
     files = scene_files(src)
     reports: list[SceneReport] = []

@@ -18,6 +18,9 @@ Every split of ``scene.SPLITS`` is present (empty when the dataset has none of i
 ``classes`` lists every name of ``scene.CLASSES`` (``"pad"`` included), ``colors`` every word of
 ``scene.COLOR_WORDS`` and ``directions`` every word of ``scene.DIRECTIONS``, in those orders,
 zeros included, so the keys are the same for every dataset.
+
+Nothing is under-counted silently: ``store.load_dataset`` has checked every categorical column
+against its full range, and ``_counts`` refuses (``DataError``) any value outside it anyway.
 """
 
 from __future__ import annotations
@@ -30,8 +33,13 @@ from mambaplace_jax.data import scene as sm
 from mambaplace_jax.data import store
 
 
-def _counts(values: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
-    return np.bincount(np.asarray(values, np.int64).ravel(), minlength=len(names))[: len(names)]
+def _counts(values: np.ndarray, names: tuple[str, ...], file: str, field: str) -> np.ndarray:
+    v = np.asarray(values, np.int64).ravel()
+    bad = (v < 0) | (v >= len(names))
+    if bad.any():
+        raise store.DataError(file, "scene", field, f"{int(bad.sum())} values outside "
+                              f"0..{len(names) - 1} (would not be counted)")
+    return np.bincount(v, minlength=len(names))
 
 
 def dataset_stats(ds: store.Dataset) -> dict:
@@ -52,9 +60,10 @@ def dataset_stats(ds: store.Dataset) -> dict:
             s["points"] += len(a["obj_xyz"])
             s["hints"] += int(a["hint_matched"].size)
             s["unmatched_hints"] += int((~np.asarray(a["hint_matched"], bool)).sum())
-            classes += _counts(a["obj_label"], sm.CLASSES)
-            colors += _counts(a["hint_color"], sm.COLOR_WORDS)
-            directions += _counts(a["hint_direction"], sm.DIRECTIONS)
+            where = str(ds.root / "scenes" / name)
+            classes += _counts(a["obj_label"], sm.CLASSES, where, "obj_label")
+            colors += _counts(a["hint_color"], sm.COLOR_WORDS, where, "hint_color")
+            directions += _counts(a["hint_direction"], sm.DIRECTIONS, where, "hint_direction")
         splits[split] = s
     return {"splits": splits,
             "classes": dict(zip(sm.CLASSES, map(int, classes))),
