@@ -3,16 +3,21 @@
 
 With only ``--stage coarse`` it trains the ``mambaplace`` model on the synthetic ``small`` city
 (generated once into the cache dir), evaluates it, and writes everything under ``runs/``.
+
+A user error (bad flag, config, data or work dir; a disk that fails) is one line on stderr and
+exit code 2; a run stopped by a non-finite loss is one line and exit code 3; one stopped by
+SIGTERM / SIGINT saves a checkpoint first and exits with 4 (continue it with ``--resume``).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
+
+from mambaplace_jax.errors import ArgumentParser, UserError, run_main  # light: no JAX
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="train.py", description=__doc__.splitlines()[0])
+    p = ArgumentParser(prog="train.py", description=__doc__.splitlines()[0])
     p.add_argument("--stage", required=True, choices=["pointnet", "coarse", "fine"])
     p.add_argument("--config", default="configs/mambaplace.py",
                    help="config file, optionally with a size: configs/text2loc.py:paper")
@@ -23,28 +28,49 @@ def main(argv=None) -> int:
     bad = [r for r in rest if not r.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
+    return run_main("train.py", lambda: _train(args, [r[len("--config."):] for r in rest]))
 
+
+def _train(args, overrides: list[str]) -> int:
     from mambaplace_jax import config as cfg
-    from mambaplace_jax.data.store import DataError
-    from mambaplace_jax.errors import UserError, one_line
+
+    config = cfg.apply_overrides(cfg.load_config_file(args.config), overrides)
+    if args.data:
+        config.data.dir = args.data
+    cfg.validate(config)  # before anything is written
+    _check_splits(config.data.dir)
+    workdir = args.workdir or f"runs/{config.model.family}-{config.size}"
+    print(f"work dir: {workdir}", flush=True)
+
     from mambaplace_jax.train import loop
 
     try:
-        config = cfg.apply_overrides(cfg.load_config_file(args.config),
-                                     [r[len("--config."):] for r in rest])
-        if args.data:
-            config.data.dir = args.data
-        workdir = args.workdir or f"runs/{config.model.family}-{config.size}"
-        print(f"work dir: {workdir}", flush=True)
         loop.train_and_evaluate(config, workdir, args.stage, resume=args.resume)
-    except (cfg.ConfigError, UserError, DataError, FileNotFoundError, FileExistsError,
-            PermissionError) as e:
-        print(f"train.py: error: {one_line(e)}", file=sys.stderr)
-        return 2
     except loop.TrainingError as e:
         print(f"train.py: {e}", file=sys.stderr)
         return 3
+    except loop.Preempted as e:  # SIGTERM / SIGINT: a checkpoint was saved
+        print(f"train.py: {e}", file=sys.stderr)
+        return 4
     return 0
+
+
+def _check_splits(data_dir: str) -> None:
+    """Training reads the train and val splits: refuse a dataset where either has no scenes."""
+    if not data_dir:
+        return  # the synthetic city: generated with every split
+    from pathlib import Path
+
+    from mambaplace_jax.data import store
+
+    if not (Path(data_dir) / store.MANIFEST).is_file():
+        return  # the training loop names what is missing
+    splits = store.read_manifest(data_dir).get("splits", {})
+    empty = [s for s in ("train", "val") if not splits.get(s)]
+    if empty:
+        raise UserError(f"--data {data_dir} has no scenes in its {' and '.join(empty)} split; "
+                        f"training needs train and val scenes (see mambaplace data-stats "
+                        f"{data_dir})")
 
 
 if __name__ == "__main__":

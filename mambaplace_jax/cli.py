@@ -1,16 +1,16 @@
 """The ``mambaplace`` command. Thin: each subcommand parses its flags and calls one function.
 
-User errors (bad paths, bad data, bad config) end with one line on stderr and exit code 2.
+User errors (bad flags, paths, data, config, work dirs; a disk that fails; running out of
+memory) end with one line on stderr, ``mambaplace <command>: error: ...``, and exit code 2
+(``errors.run_main``, shared with train.py).
 """
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
 
-
-from mambaplace_jax.errors import UserError, one_line  # UserError re-exported for subcommands
+from mambaplace_jax.errors import ArgumentParser, UserError, run_main  # noqa: F401 (re-exported)
 
 
 def _call(target: str):
@@ -19,8 +19,8 @@ def _call(target: str):
     return lambda args: getattr(importlib.import_module(module), func)(args)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mambaplace", description=__doc__.splitlines()[0])
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="mambaplace", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("make-synthetic", help="generate a synthetic KITTI360Pose-like city")
@@ -51,12 +51,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(run=_call("mambaplace_jax.eval.evaluate:cli_evaluate"))
 
     s = sub.add_parser("localize", help="localize a free-text description on a map")
-    s.add_argument("text")
+    s.add_argument("text", nargs="?", default=None,
+                   help="the description (- reads it from stdin); or give --file")
+    s.add_argument("--file", default=None, help="read the description from this text file")
     s.add_argument("--workdir", required=True)
     s.add_argument("--map", required=True, help="dataset directory whose cells form the map")
     s.add_argument("--split", choices=["train", "val", "test"], default="test")
     s.add_argument("--top-k", type=int, default=5)
-    s.add_argument("--plot", default=None, help="write a PNG of the top cells")
+    s.add_argument("--plot", default=None, help="write a PNG of the top cells (a .png path)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(run=_call("mambaplace_jax.eval.localize:cli_localize"))
 
@@ -71,27 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# Subcommands that only read and write data: any OS error or running out of memory is about the
-# user's files (a disk, a folder, a file too large for the machine), never a bug to trace back.
-DATA_COMMANDS = frozenset({"make-synthetic", "import-kitti360pose", "data-stats"})
-
-
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from mambaplace_jax.data.store import DataError  # light: numpy only
-
-    try:
-        rc = args.run(args)
-    except (UserError, DataError, FileNotFoundError, FileExistsError, PermissionError) as e:
-        print(f"mambaplace {args.command}: error: {one_line(e)}", file=sys.stderr)
-        return 2
-    except (OSError, MemoryError) as e:
-        if args.command not in DATA_COMMANDS:
-            raise
-        what = "out of memory" if isinstance(e, MemoryError) else type(e).__name__
-        print(f"mambaplace {args.command}: error: {what}: {one_line(e)}", file=sys.stderr)
-        return 2
-    return int(rc or 0)
+    return run_main(f"mambaplace {args.command}", lambda: args.run(args))
 
 
 if __name__ == "__main__":

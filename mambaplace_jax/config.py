@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import ast
 import importlib.util
+import math
 from pathlib import Path
 from typing import Any, Sequence
 
 import ml_collections
+
+from mambaplace_jax.errors import UserError
 
 FAMILIES = ("mambaplace", "mambaplace_release", "text2loc")
 SIZES = ("tiny", "small", "paper")
@@ -21,9 +24,9 @@ SIZES = ("tiny", "small", "paper")
 
 def base_config(family: str, size: str) -> ml_collections.ConfigDict:
     if family not in FAMILIES:
-        raise ValueError(f"unknown model family {family!r}; choose one of {FAMILIES}")
+        raise ConfigError(f"unknown model family {family!r}; choose one of {FAMILIES}")
     if size not in SIZES:
-        raise ValueError(f"unknown size {size!r}; choose one of {SIZES}")
+        raise ConfigError(f"unknown size {size!r}; choose one of {SIZES}")
     tiny, paper = size == "tiny", size == "paper"
     c = ml_collections.ConfigDict()
     c.size = size
@@ -133,7 +136,7 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
 
 # ----------------------------------------------------------------------------- loading + overrides
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A config file or override that does not fit the schema."""
 
 
@@ -144,11 +147,26 @@ def load_config_file(spec: str) -> ml_collections.ConfigDict:
     if not p.is_file():
         raise ConfigError(f"config file {path!r} not found (try configs/mambaplace.py)")
     spec_ = importlib.util.spec_from_file_location(f"_mambaplace_config_{p.stem}", p)
+    if spec_ is None or spec_.loader is None:
+        raise ConfigError(f"config file {path!r} is not a Python file (try configs/mambaplace.py)")
     module = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(module)
+    try:
+        spec_.loader.exec_module(module)
+    except SyntaxError as e:
+        raise ConfigError(f"config file {path!r} line {e.lineno}: {e.msg}") from None
     if not hasattr(module, "get_config"):
         raise ConfigError(f"config file {path!r} has no get_config()")
-    return module.get_config(arg) if arg else module.get_config()
+    try:
+        config = module.get_config(arg) if arg else module.get_config()
+    except ConfigError as e:
+        raise ConfigError(f"--config {spec}: {e}") from None
+    except (ValueError, TypeError, KeyError) as e:  # e.g. a size get_config does not know
+        raise ConfigError(f"--config {spec}: get_config({arg!r}) failed: "
+                          f"{' '.join(str(e).split()) or type(e).__name__}") from None
+    if not isinstance(config, ml_collections.ConfigDict):
+        raise ConfigError(f"--config {spec}: get_config() returned a {type(config).__name__}, "
+                          "not an ml_collections.ConfigDict")
+    return config
 
 
 def _parse_value(raw: str, like: Any, key: str) -> Any:
@@ -192,3 +210,170 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str]
             raise ConfigError(f"config key {key!r} is a section; set one of its keys")
         node[parts[-1]] = _parse_value(raw, node[parts[-1]], key)
     return config
+
+
+# ----------------------------------------------------------------------------- validation
+
+_INT_MIN = {  # key -> the smallest valid integer
+    "seed": 0, "data.synthetic_seed": 0, "data.num_points": 1, "data.max_objects_coarse": 1,
+    "data.max_objects_fine": 1, "data.token_len": 1, "data.prefetch": 0,
+    "model.coarse_embed_dim": 1, "model.fine_embed_dim": 1,
+    "model.text.t5_max_len": 1, "model.text.word_dim": 1, "model.text.intra_layers": 0,
+    "model.text.intra_heads": 1, "model.text.inter_layers": 0, "model.text.inter_heads": 1,
+    "model.mamba.d_state": 1, "model.mamba.d_conv": 1, "model.mamba.expand": 1,
+    "model.mamba2.d_state": 1, "model.mamba2.d_conv": 1, "model.mamba2.expand": 1,
+    "model.mamba2.headdim": 1,
+    "model.cell.pcm_blocks": 0, "model.cell.transformer_layers": 0, "model.cell.heads": 1,
+    "model.cell.ff_dim": 1,
+    "model.fine.decoder_layers": 0, "model.fine.heads": 1, "model.fine.ff_dim": 1,
+    "model.fine.mamba_blocks": 0,
+    **{f"train.{s}.{k}": 1 for s in ("pointnet", "coarse", "fine")
+       for k in ("batch_size", "epochs", "checkpoint_every")},
+    "train.coarse.lr_step": 1, "train.fine.warmup_epochs": 0, "train.fine.pmc_count_threshold": 0,
+    "train.keep_checkpoints": 1, "train.log_every": 1, "train.max_steps": None,  # any int
+    "eval.batch_size": 1,
+}
+_NUMBER = {  # key -> (lower bound, bound included, upper bound or None, bound included)
+    "model.dropout": (0.0, True, 1.0, False),
+    "model.num_points_mean": (None, True, None, True),
+    "model.num_points_std": (0.0, False, None, True),
+    **{f"train.{s}.{k}": (0.0, True, None, True) for s in ("pointnet", "coarse", "fine")
+       for k in ("learning_rate", "weight_decay")},
+    "train.coarse.lr_gamma": (0.0, False, None, True),
+    "train.coarse.temperature": (0.0, False, None, True),
+    "train.fine.warmup_learning_rate": (0.0, True, None, True),
+    "train.fine.lr_gamma": (0.0, False, None, True),
+    "train.fine.offset_weight": (0.0, True, None, True),
+    "train.fine.pmc_prob": (0.0, True, 1.0, True),
+    "train.fine.pmc_threshold": (0.0, True, 1.0, True),
+}
+_BOOL = ("model.reference_quirks", "model.fps_random_start", "model.class_embed",
+         "model.text.tam_mamba", "model.text.tam_residual_attention", "model.cell.pcm_residual",
+         "train.coarse.shuffle_hints", "train.coarse.flip_poses")
+_STRING = ("data.dir", "data.cache_dir", "model.text.t5_dir", "train.pointnet_checkpoint")
+
+
+def _enums() -> dict[str, tuple]:
+    from mambaplace_jax.data.synthetic import PRESETS
+    from mambaplace_jax.models import config as mc
+    from mambaplace_jax.nn.ssm import SCAN_MODES
+
+    return {"size": SIZES, "data.preset": tuple(PRESETS), "model.family": FAMILIES,
+            "model.scan_mode": ("",) + tuple(SCAN_MODES), "model.text.backbone": mc.BACKBONES,
+            "model.text.tam_head": mc.TAM_HEADS,
+            "model.fine.fusion": ("",) + tuple(sorted(set(mc.FINE_FUSION.values()))),
+            "train.fine.object_order": ("stored", "matched_first")}
+
+
+def _get(config, key: str) -> Any:
+    node = config
+    for part in key.split("."):
+        if not isinstance(node, ml_collections.ConfigDict) or part not in node:
+            raise ConfigError(f"the config has no {key!r}; build config files on "
+                              "mambaplace_jax.config.base_config (see configs/mambaplace.py)")
+        node = node[part]
+    return node
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _bad(key: str, value, need: str) -> ConfigError:
+    return ConfigError(f"--config.{key}={value!r}: {need}")
+
+
+def validate(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Check a config (after overrides) against the schema before anything runs or is written.
+
+    Positive batch sizes, epochs >= 1, positive widths / heads / state sizes, non-negative layer
+    and block counts, numbers in range, known family / size / preset / enum values, head counts
+    that divide the widths they split, the eval k's within ``max(eval.top_k)``, and everything
+    ``models.ModelConfig`` checks.
+
+    Returns:
+      ``config`` (unchanged).
+
+    Raises:
+      ConfigError: one line naming the ``--config.KEY`` and what it must be.
+    """
+    for key, low in _INT_MIN.items():
+        v = _get(config, key)
+        if not _is_int(v) or (low is not None and v < low):
+            raise _bad(key, v, "must be an integer" + (f" >= {low}" if low is not None else ""))
+    for key, (lo, lo_in, hi, hi_in) in _NUMBER.items():
+        v = _get(config, key)
+        ok = _is_number(v) and (lo is None or (v >= lo if lo_in else v > lo)) and \
+            (hi is None or (v <= hi if hi_in else v < hi))
+        if not ok:
+            rng = " and ".join(r for r in (
+                None if lo is None else f"{'>=' if lo_in else '>'} {lo:g}",
+                None if hi is None else f"{'<=' if hi_in else '<'} {hi:g}") if r)
+            raise _bad(key, v, "must be a finite number" + (f" {rng}" if rng else ""))
+    for key in _BOOL:
+        if not isinstance(v := _get(config, key), bool):
+            raise _bad(key, v, "must be true or false")
+    for key in _STRING:
+        if not isinstance(v := _get(config, key), str):
+            raise _bad(key, v, "must be a string")
+    for key, options in _enums().items():
+        v = _get(config, key)
+        if v not in options:
+            shown = ", ".join(repr(o) for o in options)
+            raise _bad(key, v, f"choose one of {shown}")
+    for key in ("eval.top_k", "eval.retrieval_k", "eval.localization_k", "eval.thresholds_m"):
+        v = _get(config, key)
+        kind_ok = _is_number if key.endswith("thresholds_m") else _is_int
+        if not isinstance(v, (tuple, list)) or not v or not all(kind_ok(x) and x > 0 for x in v):
+            raise _bad(key, v, "must be a non-empty list of positive "
+                       + ("numbers" if key.endswith("thresholds_m") else "integers"))
+    k_max = max(config.eval.top_k)
+    for key in ("eval.retrieval_k", "eval.localization_k"):
+        if max(_get(config, key)) > k_max:
+            raise _bad(key, tuple(_get(config, key)), f"each k must be at most max(eval.top_k) = "
+                       f"{k_max} (the number of cells retrieved); raise --config.eval.top_k")
+    _check_heads(config)
+    _check_model_config(config)
+    return config
+
+
+def _check_heads(config) -> None:
+    """Attention heads split the width they attend over; Mamba-2 heads split expand * width."""
+    from mambaplace_jax.models.config import FINE_FUSION
+
+    m = config.model
+    t = m.text
+    pairs = []  # (width key, heads key, used)
+    pairs.append(("model.text.word_dim", "model.text.intra_heads", t.intra_layers > 0))
+    pairs.append(("model.coarse_embed_dim", "model.text.inter_heads", t.inter_layers > 0))
+    pairs.append(("model.coarse_embed_dim", "model.cell.heads",
+                  m.family == "text2loc" and m.cell.transformer_layers > 0))
+    fusion = m.fine.fusion or FINE_FUSION[m.family]
+    pairs.append(("model.fine_embed_dim", "model.fine.heads",
+                  fusion == "ccam" or m.fine.decoder_layers > 0))
+    for width, heads, used in pairs:
+        w, h = _get(config, width), _get(config, heads)
+        if used and w % h:
+            raise ConfigError(f"--config.{width}={w} is not divisible by --config.{heads}={h} "
+                              "(each attention head gets width / heads channels)")
+    if m.family == "mambaplace_release":
+        inner = m.mamba2.expand * m.coarse_embed_dim
+        if inner % m.mamba2.headdim:
+            raise ConfigError(
+                f"--config.model.mamba2.headdim={m.mamba2.headdim} does not divide "
+                f"--config.model.mamba2.expand x --config.model.coarse_embed_dim = {inner}")
+
+
+def _check_model_config(config) -> None:
+    """What ``ModelConfig`` refuses (a ValueError there) as a ConfigError here."""
+    from mambaplace_jax.models.config import ModelConfig
+
+    vocab = 1 if config.model.text.backbone == "embedding" else None
+    try:
+        ModelConfig.from_config(config.model, vocab_size=vocab)
+    except (ValueError, TypeError, KeyError) as e:
+        raise ConfigError(f"model config: {' '.join(str(e).split()) or type(e).__name__}") from None

@@ -12,6 +12,10 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 # Two host devices so the data-parallel path is exercised on CPU (must be set before jax starts).
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The tiny test programs spend more time compiling than running: without XLA's optimization
+# passes tests/test_models.py + test_pool.py took 301 s instead of 459 s (loaded 2-core VM).
+# Training stays finite under it (tests/test_pool.py), and subprocesses inherit it.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 
 import pytest  # noqa: E402

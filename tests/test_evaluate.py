@@ -286,6 +286,7 @@ def test_checkpoint_that_does_not_fit_the_model(workdirs, tmp_path, capsys):
         m = json.loads(meta.read_text())
         m["config"]["model"]["coarse_embed_dim"] = 48
         meta.write_text(json.dumps(m))
+        (meta.parents[1] / "checksums.json").unlink()  # as a checkpoint saved before checksums
     rc, _, err = _run(capsys, "evaluate", "--workdir", bad)
     assert _one_line_error(rc, err) and "does not fit" in err and "coarse" in err
 

@@ -93,7 +93,15 @@ def _final_params(workdir):
     return step, jax.tree.leaves(tree["params"])
 
 
-def test_sigkilled_run_resumes_to_identical_parameters(tiny_city, tmp_path):
+def _wait_for_a_checkpoint(ckdir, proc):
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not (ckdir.exists() and any(
+            p.name.isdigit() for p in ckdir.iterdir())):
+        time.sleep(0.05)
+
+
+def test_killed_and_terminated_runs_resume_to_identical_parameters(tiny_city, tmp_path):
+    """SIGKILL at any moment, and SIGTERM (a checkpoint is saved, exit 4), both resume exactly."""
     # One device (so a persistent compile cache is safe: see conftest), shared by the three runs.
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "",
            "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla-cache"),
@@ -104,11 +112,7 @@ def test_sigkilled_run_resumes_to_identical_parameters(tiny_city, tmp_path):
     killed = tmp_path / "killed"
     proc = subprocess.Popen(_train_cmd(killed, tiny_city), env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    ckdir = killed / "checkpoints" / "coarse"
-    deadline = time.time() + 120
-    while time.time() < deadline and not (ckdir.exists() and any(
-            p.name.isdigit() for p in ckdir.iterdir())):
-        time.sleep(0.05)
+    _wait_for_a_checkpoint(killed / "checkpoints" / "coarse", proc)
     time.sleep(0.3)  # somewhere in the middle of the run, possibly mid-save
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -120,6 +124,25 @@ def test_sigkilled_run_resumes_to_identical_parameters(tiny_city, tmp_path):
     assert step_a == step_b
     for x, y in zip(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    termed = tmp_path / "termed"
+    proc = subprocess.Popen(_train_cmd(termed, tiny_city), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    _wait_for_a_checkpoint(termed / "checkpoints" / "coarse", proc)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate()
+    assert proc.returncode == 4, err[-2000:]
+    stopped_at = int(err.split("stopped by SIGTERM at coarse step ")[1].split(";")[0])
+    assert stopped_at < 10 and stopped_at in Checkpointer(
+        str(termed / "checkpoints" / "coarse")).steps()
+    r = subprocess.run(_train_cmd(termed, tiny_city, "--resume"), env=env, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"resumed coarse from {termed / 'checkpoints' / 'coarse'} step {stopped_at}" in r.stdout
+    step_c, c = _final_params(termed)
+    assert step_c == step_a
+    for x, y in zip(a, c):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
     rows = [json.loads(line) for line in (killed / "metrics.jsonl").read_text().splitlines()]
     assert {"step", "stage", "loss"} <= set(rows[0])
     val = [r for r in rows if r.get("split") == "val"]
@@ -216,7 +239,8 @@ def test_t5_directory_without_weights_is_one_line_exit_2(tiny_city, tmp_path):
     assert r.returncode == 2, r.stderr
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and str(empty) in err[0], err
-    assert not any((tmp_path / "w").iterdir()) if (tmp_path / "w").exists() else True
+    written = {p.name for p in (tmp_path / "w").iterdir()} if (tmp_path / "w").exists() else set()
+    assert written <= {".lock"}, written  # the work-dir lock only: nothing of the run
 
 
 @pytest.mark.parametrize("family", ["mambaplace", "text2loc"])

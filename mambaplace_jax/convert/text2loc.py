@@ -35,6 +35,7 @@ from typing import Any
 
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from mambaplace_jax.errors import UserError
 from mambaplace_jax.config import base_config
@@ -85,7 +86,7 @@ def infer_sizes(sd: Mapping[str, Any], stage: str) -> dict[str, int]:
     """
     out: dict[str, int] = {}
     merge = _shape(sd, "object_encoder.mlp_merge.0.0.weight")  # [D, n_features * D]
-    if merge is not None and len(merge) == 2:
+    if merge is not None and len(merge) == 2 and merge[0] > 0:
         d, n_in = merge
         if n_in != 4 * d:
             raise UserError(
@@ -98,19 +99,19 @@ def infer_sizes(sd: Mapping[str, Any], stage: str) -> dict[str, int]:
     if (n := _count(sd, "language_encoder.intra_module")) is not None:
         out["intra_layers"] = n
     for name, key in (("num_classes", "class_classifier"), ("num_colors", "color_classifier")):
-        if (s := _shape(sd, f"object_encoder.pointnet.{key}.weight")) is not None:
+        if s := _shape(sd, f"object_encoder.pointnet.{key}.weight"):
             out[name] = s[0]
     if stage == "coarse":
         if (n := _count(sd, "language_encoder.inter_module")) is not None:
             out["inter_layers"] = n
         if (n := _count(sd, "obj_inter_module")) is not None:
             out["cell_layers"] = n
-        if (s := _shape(sd, "obj_inter_module.0.linear1.weight")) is not None:
+        if s := _shape(sd, "obj_inter_module.0.linear1.weight"):
             out["cell_ff_dim"] = s[0]
     else:
         if (n := _count(sd, "cross_objects")) is not None:
             out["decoder_layers"] = n
-        if (s := _shape(sd, "cross_objects.0.linear1.weight")) is not None:
+        if s := _shape(sd, "cross_objects.0.linear1.weight"):
             out["fine_ff_dim"] = s[0]
     return out
 
@@ -169,6 +170,51 @@ def _source_names(keys: list[str], rename) -> list[str]:
     return out
 
 
+def _torch_orientation(shape: tuple, transform) -> tuple | None:
+    """The torch-side shape whose transform gives our ``shape`` (None: not invertible)."""
+    if transform is None:
+        return tuple(shape)
+    inverse = getattr(transform, "inverse", None)
+    if inverse is None:
+        return None
+    try:  # a zero-stride view: no memory, only the shape is transformed
+        return tuple(inverse(np.broadcast_to(np.zeros((), np.float32), shape)).shape)
+    except (ValueError, IndexError):
+        return None
+
+
+def _shape_mismatch(key: str, src: tuple, want: tuple, transform, rename) -> str:
+    """``key is (a, b) but the model needs (b, a) in torch's orientation ((a, b) in ours)``:
+    both orientations, so a transposed weight never reads as ``(a, b) vs (a, b)``."""
+    name = _source_names([key], rename)[0]
+    want_t = _torch_orientation(want, transform)
+    need = (f"{want_t} (torch's orientation; {want} in ours)"
+            if want_t is not None and want_t != tuple(want) else f"{want_t or want}")
+    src = tuple(src)
+    if want_t is not None and len(src) == 2 and src != want_t and src[::-1] == want_t:
+        return f"{name} is transposed: {src} where the model needs {need}"
+    if want_t is not None and len(src) != len(want_t):
+        return f"{name} is {len(src)}-D {src} where the model needs the {len(want_t)}-D {need}"
+    return f"{name} is {src} where the model needs {need}"
+
+
+def _non_finite_message(path: str, m: Match) -> str | None:
+    """Tensors of the checkpoint with NaN / inf values (named as in the file), or None."""
+    original = {renamed: orig for orig, renamed in m.renamed.items()}
+    bad = []
+    for key, (_, arr) in m.matched.items():
+        if np.issubdtype(arr.dtype, np.inexact):
+            n = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+            if n:
+                bad.append((original.get(key, key), n, int(np.size(arr))))
+    if not bad:
+        return None
+    key, n, size = bad[0]
+    more = f" (and {len(bad) - 1} more tensors)" if len(bad) > 1 else ""
+    return (f"{path}: tensor {key} holds {n} non-finite values (NaN or inf) of {size}{more}; "
+            "refusing to convert a broken checkpoint")
+
+
 def _mismatch_message(path: str, stage: str, m: Match, sd: Mapping[str, Any], rename) -> str:
     parts = []
     if m.missing:
@@ -177,7 +223,8 @@ def _mismatch_message(path: str, stage: str, m: Match, sd: Mapping[str, Any], re
     if m.unused:
         parts.append(f"unexpected keys ({len(m.unused)}): {_group(m.unused)}")
     if m.mismatched:
-        shown = "; ".join(f"{k} {src} vs {want}" for k, src, _, want in m.mismatched[:4])
+        shown = "; ".join(_shape_mismatch(k, src, want, m.table[k].transform, rename)
+                          for k, src, _, want in m.mismatched[:4])
         more = f"; ... (+{len(m.mismatched) - 4} more)" if len(m.mismatched) > 4 else ""
         parts.append(f"shape mismatches ({len(m.mismatched)}): {shown}{more}")
     other = "fine" if stage == "coarse" else "coarse"
@@ -209,11 +256,20 @@ def convert_stage(path: str, stage: str, t5_dir: str = ""):
         cfg = ModelConfig.from_config(config.model)
     except ValueError as e:  # e.g. --t5-dir's d_model differs from the checkpoint's T5 width
         raise UserError(f"{path}: {' '.join(str(e).split())}") from None
-    model = loop.build_stage_model(config, stage, vocab_size=1)
+    try:
+        model = loop.build_stage_model(config, stage, vocab_size=1)
+    except (ValueError, TypeError) as e:  # sizes read off the tensors that build no model
+        raise UserError(f"{path}: the sizes read from its tensors ({sizes}) do not build a "
+                        f"Text2Loc {stage} model ({' '.join(str(e).split())})") from None
     kwargs = conversion_kwargs(cfg, stage)
-    m = match_torch_state(model, sd, **kwargs)
+    try:
+        m = match_torch_state(model, sd, **kwargs)
+    except ConversionError as e:
+        raise UserError(f"{path}: {' '.join(str(e).split())}") from None
     if m.missing or m.unused or m.mismatched:
         raise UserError(_mismatch_message(path, stage, m, sd, kwargs["rename"]))
+    if (msg := _non_finite_message(path, m)) is not None:
+        raise UserError(msg)
     load_torch_state(model, sd, **kwargs)  # strict; cannot fail after the match above
     return config, model, sizes, m
 

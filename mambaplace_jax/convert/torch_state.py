@@ -347,8 +347,12 @@ def match_torch_state(
             ignored.append(orig)
             continue
         arr = _to_numpy(value)
-        out = row.transform(arr) if row.transform is not None else arr
         want = _target_shape(nodes[row.path])
+        try:
+            out = row.transform(arr) if row.transform is not None else arr
+        except (ValueError, IndexError):  # e.g. "transpose" of a 3-D array: a shape mismatch
+            mismatched.append((key, tuple(arr.shape), tuple(arr.shape), want))
+            continue
         if tuple(out.shape) != want:
             mismatched.append((key, tuple(arr.shape), tuple(out.shape), want))
             continue
@@ -461,6 +465,33 @@ def torch_state_dict(module: nnx.Module, prefix: str = "") -> dict[str, np.ndarr
     return out
 
 
+_UNSUPPORTED = re.compile(r"Unsupported global: GLOBAL ([\w.]+)")
+
+
+def _torch_load_message(path: str, e: BaseException) -> str:
+    """One line for a failed ``torch.load(weights_only=True)``.
+
+    A file that pickles Python objects (a whole module, an optimizer class) is refused: torch's
+    own advice to retry with ``weights_only=False`` would run code from the file, so it is never
+    relayed. Any other message is relayed without terminal escape codes.
+    """
+    import pickle
+
+    from mambaplace_jax.errors import one_line
+
+    msg = one_line(e)
+    if isinstance(e, pickle.UnpicklingError) or "weights_only" in msg:
+        found = sorted(set(_UNSUPPORTED.findall(msg)))
+        what = f" (it references {', '.join(found[:3])})" if found else ""
+        return (f"{path} is not a plain state dict: it pickles Python objects{what}, which "
+                "torch.load(weights_only=True) does not read; it is refused for safety (loading "
+                "it would run code from the file): save model.state_dict() with torch.save and "
+                "convert that")
+    detail = f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+    return (f"{path} cannot be read as a PyTorch weights file ({detail}); is it complete and a "
+            "torch.save() file?")
+
+
 def state_dict_from_file(path: str | os.PathLike, *, key: str | None = None) -> dict[str, Any]:
     """Read a state dict from `.safetensors` (numpy) or `.pth` / `.pt` / `.bin` (torch).
 
@@ -489,13 +520,13 @@ def state_dict_from_file(path: str | os.PathLike, *, key: str | None = None) -> 
             ) from e
         try:
             sd = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # torch raises UnpicklingError for non-weights content
-            raise ConversionError(
-                f"{path} is not a plain weights file (torch.load(weights_only=True) failed: {e})"
-            ) from e
+        except Exception as e:  # noqa: BLE001 - every failure means "not a weights file"
+            raise ConversionError(_torch_load_message(path, e)) from e
     else:
         raise ConversionError(f"unknown checkpoint format: {path} (.safetensors, .pth, .pt, .bin)")
     if key is not None:
+        if not isinstance(sd, Mapping) or key not in sd:
+            raise ConversionError(f"{path}: no entry {key!r} to read the state dict from")
         sd = sd[key]
     if not isinstance(sd, Mapping):
         raise ConversionError(f"{path}: expected a mapping of arrays, got {type(sd).__name__}")

@@ -9,8 +9,11 @@ ground-truth cell (see ``pipeline``). ``--json`` prints one object instead::
      "localization_recall": {"1": {"5": r, "10": r, "15": r}, "5": {...}, "10": {...}},
      "fine_mean_error_m": e}
 
-(the last two keys only with a fine checkpoint). Always writes ``W/recall_vs_k_<split>.png``
-and ``W/tsne_<split>.png``; progress and file names go to stderr with ``--json``.
+(the last two keys only with a fine checkpoint). Then writes ``W/recall_vs_k_<split>.png``
+and ``W/tsne_<split>.png``; progress and file names go to stderr with ``--json``. The results
+are printed before the plots are written: a plot that cannot be written (a read-only work dir,
+a full disk) is a one-line warning on stderr and the exit code stays 0. A checkpoint whose
+outputs are not finite is a one-line error naming it (``guards.check_finite``).
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ from __future__ import annotations
 import json
 import sys
 
-from mambaplace_jax.eval import pipeline, plots
+from mambaplace_jax.errors import UserError, user_message, warn
+from mambaplace_jax.eval import guards, pipeline, plots
 from mambaplace_jax.eval.workdir import data_dir, load_workdir
 
 
@@ -46,15 +50,27 @@ def format_tables(res: pipeline.EvalResult, method: str) -> str:
     return "\n".join(lines)
 
 
-def write_plots(res: pipeline.EvalResult, workdir, *, seed: int = 0) -> list:
-    """``recall_vs_k_<split>.png`` and ``tsne_<split>.png`` in the work dir; returns the paths."""
-    curve = plots.plot_recall_vs_k(workdir / f"recall_vs_k_{res.split}.png", res.retrieval_curve,
-                                   res.localization_curve,
-                                   title=f"recall vs k ({res.split}, {res.num_queries} queries)")
-    tsne = plots.plot_tsne(workdir / f"tsne_{res.split}.png", res.text_emb, res.cell_emb,
-                           res.pose_cell, seed=seed,
-                           title=f"t-SNE of text and cell embeddings ({res.split})")
-    return [curve, tsne]
+def write_plots(res: pipeline.EvalResult, workdir, *, seed: int = 0, on_error=None) -> list:
+    """``recall_vs_k_<split>.png`` and ``tsne_<split>.png`` in the work dir; returns the paths
+    written. Each is written on its own: with ``on_error`` (called with the path and the
+    OSError / MemoryError) a plot that fails is skipped, else the error propagates."""
+    jobs = [
+        (workdir / f"recall_vs_k_{res.split}.png", lambda p: plots.plot_recall_vs_k(
+            p, res.retrieval_curve, res.localization_curve,
+            title=f"recall vs k ({res.split}, {res.num_queries} queries)")),
+        (workdir / f"tsne_{res.split}.png", lambda p: plots.plot_tsne(
+            p, res.text_emb, res.cell_emb, res.pose_cell, seed=seed,
+            title=f"t-SNE of text and cell embeddings ({res.split})")),
+    ]
+    written = []
+    for path, plot in jobs:
+        try:
+            written.append(plot(path))
+        except (OSError, MemoryError) as e:
+            if on_error is None:
+                raise
+            on_error(path, e)
+    return written
 
 
 def cli_evaluate(args) -> int:
@@ -71,16 +87,31 @@ def cli_evaluate(args) -> int:
     try:
         data = SplitData(dataset, args.split)
     except ValueError as e:
-        from mambaplace_jax.errors import UserError
-
         raise UserError(f"{e}; pass --data with a dataset that has a {args.split} split") from None
+    if data.num_poses == 0 or data.num_cells == 0:
+        raise UserError(f"split {args.split!r} of {root} has {data.num_poses} poses and "
+                        f"{data.num_cells} cells: nothing to evaluate; pass --data with a "
+                        f"dataset whose {args.split} split has both")
     log(f"evaluating {wd.family} ({wd.path}; coarse step {wd.coarse.step}"
         + (f", fine step {wd.fine.step}" if wd.fine else ", no fine checkpoint") + f") on {root}")
     res = pipeline.run(wd, data, progress=True, log=log)
-    paths = write_plots(res, wd.path, seed=int(config.seed))
+    # The results first: a plot that cannot be written must not lose them.
     if args.json:
-        print(json.dumps(res.to_json()))
+        print(json.dumps(res.to_json(), allow_nan=False), flush=True)
     else:
-        print(format_tables(res, wd.family))
-    log("wrote " + ", ".join(str(p) for p in paths))
+        print(format_tables(res, wd.family), flush=True)
+
+    failed = {}  # reason -> paths
+
+    def plot_failed(path, e):
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else user_message(e)
+        failed.setdefault(reason, []).append(str(path))
+
+    paths = write_plots(res, wd.path, seed=int(config.seed), on_error=plot_failed)
+    if paths:
+        log("wrote " + ", ".join(str(p) for p in paths))
+    if failed:
+        warn("mambaplace evaluate", "could not write the plot(s) " + "; ".join(
+            f"{', '.join(ps)} ({reason})" for reason, ps in failed.items())
+            + "; the results above are complete")
     return 0

@@ -19,6 +19,11 @@ centre, and the output says so.
      "results": [{"rank": 1, "scene": name, "cell_id": id, "score": s, "x": m, "y": m}, ...]}
 
 with x, y world metres.
+
+The text is the positional argument, ``-`` to read it from stdin, or ``--file PATH`` (exactly one
+of the two; at most ``MAX_QUERY_BYTES``, UTF-8). ``--plot P.png`` writes the figure after the
+results are printed (a failure to write it is then a one-line error, exit code 2). Non-finite
+model outputs are a one-line error naming the checkpoint, never ``NaN`` in the JSON.
 """
 
 from __future__ import annotations
@@ -32,12 +37,13 @@ from mambaplace_jax.errors import UserError
 from mambaplace_jax.data import batching, text
 from mambaplace_jax.data import scene as sm
 from mambaplace_jax.data.split_view import SplitData
-from mambaplace_jax.eval import embed, metrics, plots
+from mambaplace_jax.eval import embed, guards, metrics, plots
 from mambaplace_jax.eval.pipeline import cells_to_world
 from mambaplace_jax.eval.workdir import StageModel, load_workdir
 from mambaplace_jax.train.sharding import data_mesh
 
 _SENTENCE_END = re.compile(r"(?<=[.!?;])\s+|\s*\n\s*")
+MAX_QUERY_BYTES = 1 << 20  # a description is a few sentences; the models read 6 of them
 
 
 def split_hints(query: str, num_hints: int = sm.NUM_HINTS) -> tuple[list[str], list[str]]:
@@ -132,11 +138,15 @@ def localize(wd, data: SplitData, query: str, top_k: int, *, warn=None
     config = wd.config
     cell_emb = embed.embed_cells(wd.coarse.encoder(data_mesh(config.eval.batch_size)), data,
                                  config, seed=int(config.seed))
-    q = encode_query(wd.coarse, wd.tokenizer, hints)
+    guards.check_finite(cell_emb, "cell embeddings", wd.coarse, wd.path)
+    q = guards.check_finite(encode_query(wd.coarse, wd.tokenizer, hints), "text embeddings",
+                            wd.coarse, wd.path)
     top = metrics.top_k_cells(q[None], cell_emb, top_k)[0]
-    scores = cell_emb[top] @ q
+    scores = guards.check_finite(cell_emb[top] @ q, "scores", wd.coarse, wd.path)
     if wd.fine is not None:
-        xy = cells_to_world(data, top, fine_positions(wd.fine, data, wd.tokenizer, hints, top))
+        pred = guards.check_finite(fine_positions(wd.fine, data, wd.tokenizer, hints, top),
+                                   "positions", wd.fine, wd.path)
+        xy = cells_to_world(data, top, pred)
         position = "fine"
     else:
         bbox = data.cell_bbox_w[top]
@@ -181,30 +191,67 @@ def plot_cells(path: str, data: SplitData, out: dict, cells_idx: np.ndarray, *,
     plots.plot_localization(path, cells, title=out["query"][:120])
 
 
+def read_query(text_arg: str | None, file: str | None, *, stdin=None) -> str:
+    """The description: the argument, stdin for ``-``, or the contents of ``--file``."""
+    if (text_arg is None) == (file is None):
+        raise UserError("give the description either as the text argument (- reads it from "
+                        "stdin) or with --file PATH" + (", not both" if file is not None else ""))
+    if text_arg is not None and text_arg != "-":
+        return text_arg
+    where = "stdin" if file is None else f"--file {file}"
+    try:
+        if file is None:
+            stdin = stdin or sys.stdin
+            raw = getattr(stdin, "buffer", stdin).read(MAX_QUERY_BYTES + 1)
+        else:
+            with open(file, "rb") as f:
+                raw = f.read(MAX_QUERY_BYTES + 1)
+    except OSError as e:
+        raise UserError(f"{where}: cannot read it ({e.strerror or e})") from None
+    if len(raw) > MAX_QUERY_BYTES:
+        raise UserError(f"{where}: longer than {MAX_QUERY_BYTES >> 20} MiB; a description is a "
+                        "few sentences")
+    if isinstance(raw, bytes):
+        try:
+            raw = raw.decode("utf-8-sig")
+        except UnicodeDecodeError as e:
+            raise UserError(f"{where}: not UTF-8 text (byte {e.start})") from None
+    return raw.strip()
+
+
 def cli_localize(args) -> int:
     from mambaplace_jax.data import store
 
     if args.top_k < 1:
         raise UserError(f"--top-k must be at least 1, got {args.top_k}")
+    plot = guards.check_plot_path(args.plot) if args.plot else None
+    query = read_query(args.text, getattr(args, "file", None))
     wd = load_workdir(args.workdir)
     dataset = store.load_dataset(args.map, splits=[args.split])
     try:
         data = SplitData(dataset, args.split)
     except ValueError as e:
         raise UserError(f"--map {args.map}: {e}; choose another --split or --map") from None
+    if data.num_cells == 0:
+        raise UserError(f"--map {args.map}: split {args.split!r} has no cells; choose another "
+                        "--split or --map")
     top_k = min(args.top_k, data.num_cells)
     if top_k < args.top_k:
         print(f"mambaplace localize: warning: the map has only {data.num_cells} cells; "
               f"showing {top_k}", file=sys.stderr)
-    out, top = localize(wd, data, args.text, top_k)
-    if args.plot:
-        plot_cells(args.plot, data, out, top)
+    out, top = localize(wd, data, query, top_k)
+    # The results first: a plot that cannot be written must not lose them.
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps(out, allow_nan=False), flush=True)
     else:
-        print(format_table(out))
-        if args.plot:
-            print(f"wrote {args.plot}")
+        print(format_table(out), flush=True)
+    if plot is not None:
+        try:
+            plot_cells(plot, data, out, top)
+        except (OSError, MemoryError) as e:
+            reason = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
+            raise UserError(f"--plot {plot}: could not write it ({reason}); the results above "
+                            "are complete") from None
+        if not args.json:
+            print(f"wrote {plot}")
     return 0
-
-

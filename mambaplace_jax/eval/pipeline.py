@@ -34,6 +34,7 @@ from tqdm.auto import tqdm
 from mambaplace_jax.data import batching, text
 from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.eval import embed, metrics
+from mambaplace_jax.eval.guards import check_finite
 from mambaplace_jax.eval.workdir import StageModel, TrainedWorkdir, hint_features
 from mambaplace_jax.train.sharding import data_mesh
 
@@ -134,6 +135,9 @@ def run(wd: TrainedWorkdir, data: SplitData, *, progress: bool = False,
     coarse_features = hint_features(config)
     log(f"embedding {data.num_cells} cells and {data.num_poses} queries of split {data.split!r}")
     ret = embed.evaluate_retrieval(enc, data, config, wd.tokenizer, features=coarse_features)
+    # NaN embeddings rank arbitrarily and break the t-SNE: a broken checkpoint, named.
+    check_finite(ret["cell_emb"], "cell embeddings", wd.coarse, wd.path)
+    check_finite(ret["text_emb"], "text embeddings", wd.coarse, wd.path)
     top = ret["top"]
     k_max = top.shape[1]
     curve = metrics.retrieval_recall(top, data.pose_cell, range(1, k_max + 1))
@@ -154,6 +158,7 @@ def run(wd: TrainedWorkdir, data: SplitData, *, progress: bool = False,
     poses = np.repeat(np.arange(q), k_max)
     pred = predict_fine(wd.fine, data, wd.tokenizer, poses, top.reshape(-1), batch_size=fine_bs,
                         features=fine_features, seed=fc.seed, progress=progress)
+    check_finite(pred, "positions", wd.fine, wd.path)
     pred_w = cells_to_world(data, top, pred.reshape(q, k_max, 2))
     same_scene = data.cell_scene[top] == data.pose_scene[:, None]
     pose_w = data.pose_w[:, :2]
@@ -167,6 +172,7 @@ def run(wd: TrainedWorkdir, data: SplitData, *, progress: bool = False,
     gt = predict_fine(wd.fine, data, wd.tokenizer, np.arange(q), gt_cells,
                       batch_size=1 if mixes_batch_axis(fc) else fc.eval.batch_size,
                       features=fine_features, seed=fc.seed + 1, progress=progress)
+    check_finite(gt, "positions", wd.fine, wd.path)
     gt_w = cells_to_world(data, gt_cells, gt)
     res.pred_w, res.same_scene, res.localization_recall = pred_w, same_scene, loc
     res.localization_curve = {e: np.array([loc_curve[str(k)][e] for k in range(1, k_max + 1)])

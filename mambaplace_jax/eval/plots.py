@@ -4,6 +4,8 @@ and the top cells of a localization query. Also a small exact t-SNE in numpy (no
 
 from __future__ import annotations
 
+import os
+import secrets
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -100,6 +102,26 @@ def tsne_kl(x: np.ndarray, y: np.ndarray, perplexity: float = 30.0) -> float:
 
 # ----------------------------------------------------------------------------- figures
 
+def _save(fig, path: str | Path, dpi: int) -> Path:
+    """Write ``fig`` as a PNG to exactly ``path`` (no suffix added), atomically.
+
+    The PNG is written to a temporary file next to ``path`` and renamed over it, so a failure
+    (disk full, read-only folder) leaves no truncated image and an older plot intact; the
+    temporary file is removed. OSError propagates.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # umask applies
+        with os.fdopen(fd, "wb") as f:
+            fig.savefig(f, format="png", dpi=dpi)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
 def _pyplot():
     import matplotlib
 
@@ -132,9 +154,10 @@ def plot_recall_vs_k(path: str | Path, retrieval_curve: np.ndarray,
     ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
     ax.set_title(title or "recall vs k")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    try:
+        return _save(fig, path, 120)
+    finally:
+        plt.close(fig)
 
 
 def tsne_sample(pose_cell: np.ndarray, num_cells: int, max_points: int = 500, seed: int = 0
@@ -183,9 +206,10 @@ def plot_tsne(path: str | Path, text_emb: np.ndarray, cell_emb: np.ndarray,
     ax.legend(loc="best", fontsize=8)
     ax.set_title(title or "t-SNE of text and cell embeddings (lines: matched pairs)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    try:
+        return _save(fig, path, 120)
+    finally:
+        plt.close(fig)
 
 
 def plot_localization(path: str | Path, cells: Sequence[dict], *, title: str = "") -> Path:
@@ -221,6 +245,7 @@ def plot_localization(path: str | Path, cells: Sequence[dict], *, title: str = "
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    try:
+        return _save(fig, path, 110)
+    finally:
+        plt.close(fig)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 from typing import Any, Optional
 
@@ -19,9 +20,9 @@ import ml_collections
 
 from mambaplace_jax.errors import UserError
 from mambaplace_jax.data import text
-from mambaplace_jax.eval import embed
+from mambaplace_jax.eval import embed, guards
 from mambaplace_jax.train import loop, steps
-from mambaplace_jax.train.checkpointing import Checkpointer
+from mambaplace_jax.train.checkpointing import CheckpointError, Checkpointer
 from mambaplace_jax.train.sharding import replicate
 
 
@@ -78,15 +79,9 @@ def load_stage(workdir: Path, stage: str, family: str, vocab_size: int) -> Optio
         return None
     metric, mode = loop.BEST_METRIC[stage]
     ck = Checkpointer(str(ckdir), best_metric=metric, best_mode=mode)
-    try:
-        step = ck.best_step()
-        if step is None:
-            return None
-        try:
-            meta = ck.restore_meta(step)
-        except Exception as e:  # noqa: BLE001 - any unreadable meta is the same user error
-            raise UserError(f"{ckdir} step {step}: unreadable checkpoint meta "
-                            f"({type(e).__name__}); {_train_hint(stage, workdir)} again") from None
+
+    def restore(step):
+        meta = ck.restore_meta(step)
         ck_family = meta.get("family")
         if ck_family != family:
             raise UserError(f"{ckdir} holds a {ck_family!r} {stage} checkpoint but "
@@ -108,10 +103,18 @@ def load_stage(workdir: Path, stage: str, family: str, vocab_size: int) -> Optio
                                     opt_state=tx.init(params))
         try:
             state, _ = ck.restore(step, abstract)
+        except CheckpointError:
+            raise
         except Exception as e:  # noqa: BLE001 - Orbax raises several types for a misfit tree
             raise UserError(f"the {stage} checkpoint {ckdir} step {step} does not fit the "
                             f"{family!r} {stage} model of its config ({_one_line(e)}); "
                             f"{_train_hint(stage, workdir)} into a fresh --workdir") from None
+        return step, meta, config, graphdef, state
+
+    try:
+        # The best step; if it is damaged, the newest good one (said on stderr).
+        step, meta, config, graphdef, state = ck.restore_first_good(
+            ck.candidates("best"), restore, log=lambda m: print(m, file=sys.stderr, flush=True))
     finally:
         ck.close()
     return StageModel(stage=stage, step=int(step), config=config, meta=meta, graphdef=graphdef,
@@ -126,6 +129,7 @@ def load_workdir(workdir: str | Path, *, need_coarse: bool = True) -> TrainedWor
         checkpoint of another family than config.json says, or one that does not fit the model.
     """
     path = Path(workdir).absolute()
+    guards.check_workdir(path)  # a file as the work dir, JSON of the wrong shape
     if not path.is_dir():
         raise UserError(f"work dir {path} does not exist; {_train_hint('coarse', path)}")
     cfg_file, tok_file = path / "config.json", path / "tokenizer.json"

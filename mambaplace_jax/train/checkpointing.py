@@ -1,21 +1,45 @@
-"""Checkpoints: Orbax ``CheckpointManager`` behind one small class.
+"""Checkpoints: Orbax ``CheckpointManager`` behind one small class, verified on restore.
 
 A checkpoint holds two items: ``state`` (the train-state pytree of arrays: params, batch stats,
 optimizer state, step, rng) and ``meta`` (JSON: the data-iterator state, the model family, the
 config). Orbax writes each step under a temporary name and commits it by rename, so a run killed
 mid-save leaves only complete steps behind. The latest ``keep`` steps are kept, plus the best one
 by the validation metric.
+
+Verification: after a save, ``checksums.json`` in the step folder records the size and sha256 of
+every file of the step (written under a temporary name and renamed, as the dataset manifest). A
+restore re-hashes the files first and refuses a step whose files changed, went missing or whose
+arrays are not finite (``CheckpointError``); ``restore_first_good`` then falls back to the next
+candidate step and says so. A state with non-finite values is never written
+(``NonFiniteStateError``). Steps saved before checksums existed are restored unverified.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
-from typing import Any, Optional
+import shutil
+from pathlib import Path
+from typing import Any, Callable, Iterable, Optional
 
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as policies
+
+from mambaplace_jax.errors import UserError
+
+CHECKSUMS = "checksums.json"
+
+
+class CheckpointError(UserError):
+    """A checkpoint step that cannot be used (changed files, unreadable, non-finite arrays)."""
+
+
+class NonFiniteStateError(ValueError):
+    """A state with NaN / Inf values was about to be saved."""
 
 
 class _NoMetricsNote(logging.Filter):
@@ -28,11 +52,29 @@ class _NoMetricsNote(logging.Filter):
 logging.getLogger("absl").addFilter(_NoMetricsNote())
 
 
+def _all_finite(tree: Any) -> bool:
+    leaves = [x for x in jax.tree.leaves(tree)
+              if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+
+
+def _file_digests(root: Path) -> dict[str, list]:
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.name != CHECKSUMS:
+            h = hashlib.sha256()
+            with open(p, "rb") as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    h.update(chunk)
+            out[p.relative_to(root).as_posix()] = [p.stat().st_size, h.hexdigest()]
+    return out
+
+
 class Checkpointer:
     """Save / restore train states under ``directory`` (made absolute: Orbax needs that).
 
     Args:
-      directory: checkpoint root (``<workdir>/checkpoints``).
+      directory: checkpoint root (``<workdir>/checkpoints/<stage>``).
       keep: how many of the latest steps to keep.
       best_metric: name of the metric that ranks checkpoints (e.g. ``"val_r5"``), or None.
       best_mode: ``"max"`` or ``"min"``.
@@ -58,14 +100,28 @@ class Checkpointer:
         self._manager = ocp.CheckpointManager(self.directory, item_names=("state", "meta"),
                                               options=options)
 
+    def step_dir(self, step: int) -> Path:
+        return Path(self.directory) / str(step)
+
     def save(self, step: int, state: Any, meta: dict, metrics: Optional[dict] = None) -> None:
-        """Write ``state`` and ``meta`` as ``step``; ``metrics`` ranks it for the best checkpoint."""
+        """Write ``state`` and ``meta`` as ``step``; ``metrics`` ranks it for the best checkpoint.
+
+        Raises:
+          NonFiniteStateError: ``state`` holds NaN / Inf (nothing is written).
+        """
+        if not _all_finite(state):
+            raise NonFiniteStateError(f"the state of step {step} holds non-finite values; "
+                                      "not saved")
         if metrics is not None and self.best_metric is not None and self.best_metric not in metrics:
             metrics = None
         self._manager.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
             metrics=metrics, force=True)
         self._manager.wait_until_finished()
+        d = self.step_dir(step)
+        tmp = d / (CHECKSUMS + ".tmp")
+        tmp.write_text(json.dumps({"version": 1, "files": _file_digests(d)}, sort_keys=True))
+        os.replace(tmp, d / CHECKSUMS)
 
     def steps(self) -> list[int]:
         return list(self._manager.all_steps())
@@ -83,16 +139,86 @@ class Checkpointer:
         pick = max if self.best_mode == "max" else min
         return pick(scored)[1]
 
+    def candidates(self, prefer: str) -> list[int]:
+        """Steps to try, best first: ``prefer`` "latest" (resume) or "best" (evaluate), then the
+        other steps newest first."""
+        first = self.latest_step() if prefer == "latest" else self.best_step()
+        rest = sorted((s for s in self.steps() if s != first), reverse=True)
+        return ([first] if first is not None else []) + rest
+
+    def verify(self, step: int) -> None:
+        """Raise ``CheckpointError`` when the files of ``step`` differ from its checksums."""
+        d = self.step_dir(step)
+        path = d / CHECKSUMS
+        if not path.exists():
+            return  # saved before checksums existed (or killed between commit and checksums)
+        try:
+            want = json.loads(path.read_text())["files"]
+        except (ValueError, KeyError, TypeError, OSError):
+            raise CheckpointError(f"{path} is unreadable") from None
+        got = _file_digests(d)
+        for name, (size, digest) in sorted(want.items()):
+            if name not in got:
+                raise CheckpointError(f"{d / name} is missing")
+            if got[name] != [size, digest]:
+                how = (f"{got[name][0]} bytes, {size} when saved" if got[name][0] != size
+                       else "same size, other sha256")
+                raise CheckpointError(f"{d / name} has changed since it was saved ({how})")
+
     def restore_meta(self, step: int) -> dict:
-        return dict(self._manager.restore(step, args=ocp.args.Composite(
-            meta=ocp.args.JsonRestore()))["meta"])
+        self.verify(step)
+        try:
+            return dict(self._manager.restore(step, args=ocp.args.Composite(
+                meta=ocp.args.JsonRestore()))["meta"])
+        except Exception as e:  # noqa: BLE001 - Orbax raises many types for a damaged step
+            raise CheckpointError(f"{self.step_dir(step)}: unreadable meta "
+                                  f"({type(e).__name__})") from None
 
     def restore(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
-        """Restore ``step`` into the structure, shapes and dtypes of ``abstract_state``."""
+        """Restore ``step`` into the structure, shapes and dtypes of ``abstract_state``.
+
+        Raises:
+          CheckpointError: the step's files changed, or its arrays are not finite.
+          ValueError and Orbax's errors: the step does not fit ``abstract_state``.
+        """
+        self.verify(step)
         target = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, abstract_state)
         out = self._manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
+        if not _all_finite(out["state"]):
+            raise CheckpointError(f"{self.step_dir(step)} holds non-finite arrays")
         return out["state"], dict(out["meta"])
+
+    def restore_first_good(self, steps: Iterable[int], restore: Callable[[int], Any], *,
+                           log: Callable[[str], None] = print, quarantine: bool = False) -> Any:
+        """``restore(step)`` for the first of ``steps`` that is not a ``CheckpointError``.
+
+        Each unusable step is reported in one line; with ``quarantine`` (a resumed run, which
+        will save those step numbers again) it is moved to ``<directory>.corrupt/``, not deleted.
+
+        Raises:
+          CheckpointError: no step could be restored.
+        """
+        reasons = []
+        for step in steps:
+            try:
+                return restore(step)
+            except CheckpointError as e:
+                reasons.append(f"step {step}: {e}")
+                log(f"warning: checkpoint step {step} is unusable ({e}); trying an older one")
+                if quarantine:
+                    self.quarantine(step)
+        raise CheckpointError(f"no usable checkpoint in {self.directory} ("
+                              + ("; ".join(reasons) or "no steps") + ")")
+
+    def quarantine(self, step: int) -> Path:
+        dest = Path(self.directory + ".corrupt") / str(step)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if dest.exists():
+            shutil.rmtree(dest)
+        shutil.move(str(self.step_dir(step)), str(dest))
+        self._manager.reload()
+        return dest
 
     def close(self) -> None:
         self._manager.close()

@@ -14,6 +14,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any, Optional
@@ -28,14 +30,15 @@ from tqdm.auto import tqdm
 
 from mambaplace_jax.data import batching, store, text
 from mambaplace_jax.data.split_view import SplitData
-from mambaplace_jax.errors import UserError
+from mambaplace_jax.errors import UserError, one_line
 from mambaplace_jax.eval import embed
 from mambaplace_jax.eval import metrics as embed_metrics
 from mambaplace_jax.models import ModelConfig, build_model
 from mambaplace_jax.train import steps
-from mambaplace_jax.train.checkpointing import Checkpointer
+from mambaplace_jax.train.checkpointing import CheckpointError, Checkpointer, NonFiniteStateError
 from mambaplace_jax.train.metrics_log import MetricsLog, plot_curves
 from mambaplace_jax.train.sharding import data_mesh, replicate, shard_batch
+from mambaplace_jax.train.workdir_lock import WorkdirLock
 
 STAGES = ("pointnet", "coarse", "fine")
 # What ranks checkpoints per stage, and in which direction.
@@ -179,19 +182,18 @@ def load_pointnet_into(model: nnx.Module, pointnet_workdir: str, config, *, log=
     ckdir = Path(pointnet_workdir) / "checkpoints" / "pointnet"
     ck = Checkpointer(str(ckdir), best_metric=BEST_METRIC["pointnet"][0],
                       best_mode=BEST_METRIC["pointnet"][1])
-    step = ck.best_step()
-    if step is None:
+    if ck.best_step() is None:
         raise UserError(f"train.pointnet_checkpoint={pointnet_workdir}: no PointNet checkpoint in "
                         f"{ckdir}; run `python train.py --stage pointnet --workdir {pointnet_workdir}`")
-    meta = ck.restore_meta(step)
     pn_model = build_stage_model(config, "pointnet", 1)
     g, p, r = steps.split_model(pn_model)
     tx = make_tx(config.train.pointnet, p)
     abstract = steps.TrainState(step=jnp.zeros((), jnp.int32), params=p, rest=r,
                                 opt_state=tx.init(p))
-    restored, _ = ck.restore(step, abstract)
+    restored, meta = ck.restore_first_good(ck.candidates("best"),
+                                           lambda step: ck.restore(step, abstract), log=log)
     nnx.update(model.object_encoder.pointnet, restored.params, restored.rest)
-    log(f"PointNet++ initialized from {ckdir} step {step} "
+    log(f"PointNet++ initialized from {ckdir} step {int(restored.step)} "
         f"(val class acc {meta.get('metrics', {}).get('val_class_acc', float('nan')):.3f})")
     ck.close()
 
@@ -257,12 +259,20 @@ class Validator:
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: str, *,
                        resume: bool = False, log=print) -> dict[str, float]:
-    """Train one stage; returns the final validation metrics."""
+    """Train one stage; returns the final validation metrics.
+
+    One writer per work dir (``WorkdirLock``). SIGTERM / SIGINT save a checkpoint at the current
+    step and raise ``Preempted``; ``resume`` then continues exactly, as after SIGKILL. On resume
+    a damaged newest step is reported, moved to ``checkpoints/<stage>.corrupt/`` and the newest
+    good one is used.
+    """
     if stage not in STAGES:
         raise UserError(f"--stage must be one of {STAGES}")
     if stage != "pointnet":
         check_t5_dir(config)
     workdir = Path(workdir).absolute()
+    if workdir.exists() and not workdir.is_dir():
+        raise UserError(f"--workdir {workdir} is a file, not a folder; choose another --workdir")
     try:
         workdir.mkdir(parents=True, exist_ok=True)
         probe = workdir / ".write-test"
@@ -271,6 +281,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
     except OSError as e:
         raise UserError(f"work dir {workdir} is not writable ({e.strerror}); choose another "
                         "--workdir") from None
+    with WorkdirLock(workdir):
+        return _train(config, workdir, stage, resume=resume, log=log)
+
+
+def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str, float]:
     ckdir = workdir / "checkpoints" / stage
     metric_name, mode = BEST_METRIC[stage]
     if ckdir.exists() and any(ckdir.iterdir()) and not resume:
@@ -285,11 +300,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
     features = (HintFeatures(config, default_cache_dir(config))
                 if config.model.text.backbone == "t5" and stage != "pointnet" else None)
     tokenizer = load_tokenizer(workdir, train_data)
-    (workdir / "config.json").write_text(config.to_json_best_effort(indent=1, sort_keys=True))
 
     tc = getattr(config.train, stage)
     it = make_iterator(stage, train_data, config, tokenizer, train=True,
                        batch_size=tc.batch_size, seed=config.seed)
+    total = it.batches_per_epoch * tc.epochs
+    if config.train.max_steps > 0:
+        total = min(total, config.train.max_steps)
+    if total <= 0:
+        raise UserError(f"train.{stage}.epochs={tc.epochs} gives no training step; set "
+                        f"--config.train.{stage}.epochs to 1 or more")
     model = build_stage_model(config, stage, tokenizer.vocab_size)
     if stage != "pointnet" and config.train.pointnet_checkpoint:
         load_pointnet_into(model, config.train.pointnet_checkpoint, config, log=log)
@@ -302,21 +322,18 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
                              opt_state=tx.init(params))
     ck = Checkpointer(str(ckdir), keep=config.train.keep_checkpoints, best_metric=metric_name,
                       best_mode=mode)
-    if resume and ck.latest_step() is not None:
-        state, meta = ck.restore(ck.latest_step(), state)
-        it.restore(meta["iterator"])
-        log(f"resumed {stage} from {ckdir} step {int(state.step)}")
+    if resume and ck.steps():
+        state = _resume(ck, state, it, stage, log)
     elif resume:
         log(f"--resume: no checkpoint in {ckdir} yet, starting from scratch")
+    # Only now that the run's state fits: a failed resume leaves the old config.json as it was.
+    (workdir / "config.json").write_text(config.to_json_best_effort(indent=1, sort_keys=True))
 
     mesh = data_mesh(tc.batch_size)
     state = replicate(state, mesh)
     rng = jax.random.PRNGKey(config.seed)
     train_step = jax.jit(steps.make_train_step(graphdef, tx, make_stage(stage, config)),
                          donate_argnums=0)
-    total = it.batches_per_epoch * tc.epochs
-    if config.train.max_steps > 0:
-        total = min(total, config.train.max_steps)
     warmup_steps = it.batches_per_epoch * tc.get("warmup_epochs", 0)
     metrics_log = MetricsLog(workdir)
     validator = Validator(stage, graphdef, val_data, config, tokenizer, features,
@@ -329,47 +346,58 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
     bar = tqdm(total=total, initial=step, desc=f"{stage}", unit="step", dynamic_ncols=True,
                disable=None)
     t_last, n_last = time.perf_counter(), 0
+
+    def save(metrics):
+        try:
+            ck.save(step, state, _meta(source, stage, config, metrics), metrics=metrics)
+        except NonFiniteStateError as e:
+            raise TrainingError(f"{e} ({stage}); the last good checkpoint is kept in {ckdir}; "
+                                f"lower --config.train.{stage}.learning_rate and --resume") from None
+
     try:
-        while step < total:
-            epoch = step // it.batches_per_epoch
-            if warmup_steps and step == warmup_steps:
-                state = state.replace(opt_state=replicate(tx.init(state.params), mesh))
-            state = state.replace(opt_state=set_learning_rate(
-                state.opt_state, epoch_learning_rate(stage, tc, epoch)))
-            batch = next(source)
-            if features is not None:
-                batch = features(batch)
-            # The state is donated: a non-finite loss stops before anything is saved, so the
-            # checkpoints on disk stay the last good ones.
-            state, metrics = train_step(state, shard_batch(batch, mesh), rng)
-            step += 1
-            loss = float(metrics["loss"])
-            if not math.isfinite(loss):
-                raise TrainingError(f"non-finite loss ({loss}) at {stage} step {step}; stopped. "
-                                    f"The last good checkpoint is kept in {ckdir}; lower "
-                                    f"--config.train.{stage}.learning_rate and --resume")
-            n_last += int(batch["valid"].sum())
-            if step % config.train.log_every == 0 or step == total:
-                dt = time.perf_counter() - t_last
-                row = {"step": step, "stage": stage, "epoch": epoch,
-                       "lr": float(state.opt_state.hyperparams["learning_rate"]),
-                       "samples_per_s": n_last / max(dt, 1e-9),
-                       **{k: float(v) for k, v in metrics.items()}}
-                metrics_log.write(row)
-                bar.set_postfix(loss=f"{loss:.4f}", sps=f"{row['samples_per_s']:.0f}")
-                t_last, n_last = time.perf_counter(), 0
-            bar.update(1)
-            end_of_epoch = step % it.batches_per_epoch == 0 or step == total
-            if end_of_epoch:
-                val_metrics = validator(state)
-                metrics_log.write({"step": step, "stage": stage, "split": "val", "epoch": epoch,
-                                   **val_metrics})
-                log(f"{stage} epoch {epoch + 1}: " + ", ".join(
-                    f"{k}={v:.4f}" for k, v in sorted(val_metrics.items())))
-            if end_of_epoch or step % tc.checkpoint_every == 0:
-                ck.save(step, state, _meta(source, stage, config, val_metrics if end_of_epoch
-                                           else None),
-                        metrics=val_metrics if end_of_epoch else None)
+        with StopSignals() as stop:
+            while step < total:
+                epoch = step // it.batches_per_epoch
+                if warmup_steps and step == warmup_steps:
+                    state = state.replace(opt_state=replicate(tx.init(state.params), mesh))
+                state = state.replace(opt_state=set_learning_rate(
+                    state.opt_state, epoch_learning_rate(stage, tc, epoch)))
+                batch = next(source)
+                if features is not None:
+                    batch = features(batch)
+                # The state is donated: a non-finite loss stops before anything is saved, so the
+                # checkpoints on disk stay the last good ones.
+                state, metrics = train_step(state, shard_batch(batch, mesh), rng)
+                step += 1
+                loss = float(metrics["loss"])
+                if not math.isfinite(loss):
+                    raise TrainingError(f"non-finite loss ({loss}) at {stage} step {step}; "
+                                        f"stopped. The last good checkpoint is kept in {ckdir}; "
+                                        f"lower --config.train.{stage}.learning_rate and --resume")
+                n_last += int(batch["valid"].sum())
+                if step % config.train.log_every == 0 or step == total:
+                    dt = time.perf_counter() - t_last
+                    row = {"step": step, "stage": stage, "epoch": epoch,
+                           "lr": float(state.opt_state.hyperparams["learning_rate"]),
+                           "samples_per_s": n_last / max(dt, 1e-9),
+                           **{k: float(v) for k, v in metrics.items()}}
+                    metrics_log.write(row)
+                    bar.set_postfix(loss=f"{loss:.4f}", sps=f"{row['samples_per_s']:.0f}")
+                    t_last, n_last = time.perf_counter(), 0
+                bar.update(1)
+                end_of_epoch = step % it.batches_per_epoch == 0 or step == total
+                if end_of_epoch:
+                    val_metrics = validator(state)
+                    metrics_log.write({"step": step, "stage": stage, "split": "val",
+                                       "epoch": epoch, **val_metrics})
+                    log(f"{stage} epoch {epoch + 1}: " + ", ".join(
+                        f"{k}={v:.4f}" for k, v in sorted(val_metrics.items())))
+                stopping = stop.signal  # read once: a signal from here on waits a step
+                if end_of_epoch or step % tc.checkpoint_every == 0 or stopping:
+                    save(val_metrics if end_of_epoch else None)
+                if stopping and step < total:
+                    raise Preempted(f"stopped by {stop.signal} at {stage} step {step}; the "
+                                    f"checkpoint is saved in {ckdir}; continue with --resume")
         best = ck.best_step()
     finally:
         bar.close()
@@ -380,6 +408,57 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
     plot_curves(metrics_log.rows(), workdir / f"curves_{stage}.png", stage=stage)
     log(f"done: {stage} -> {workdir} (best checkpoint: step {best})")
     return val_metrics
+
+
+def _resume(ck: Checkpointer, state: steps.TrainState, it, stage: str, log) -> steps.TrainState:
+    """The newest good step of ``ck`` restored into ``state``'s structure; ``it`` moved to it."""
+    def restore(step):
+        try:
+            restored, meta = ck.restore(step, state)
+        except CheckpointError:
+            raise
+        except Exception as e:  # noqa: BLE001 - Orbax raises many types for a misfit tree
+            raise UserError(f"{ck.step_dir(step)} does not fit the {stage} model of this config "
+                            f"({one_line(e)[:200]}); resume with the config the run was started "
+                            "with, or train into a fresh --workdir") from None
+        try:
+            it.restore(meta["iterator"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"{ck.step_dir(step)}: its data position does not fit this config "
+                            f"({one_line(e)}); resume with the config the run was started "
+                            "with") from None
+        return restored
+
+    restored = ck.restore_first_good(ck.candidates("latest"), restore, log=log, quarantine=True)
+    log(f"resumed {stage} from {ck.directory} step {int(restored.step)}")
+    return restored
+
+
+class Preempted(RuntimeError):
+    """SIGTERM / SIGINT stopped the run after saving a checkpoint; ``--resume`` continues it."""
+
+
+class StopSignals:
+    """Within ``with``, SIGTERM / SIGINT only set ``.signal`` (their name), so the loop can save
+    a checkpoint and stop between steps. Outside the main thread it does nothing."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.signal: Optional[str] = None
+        self._old: dict = {}
+
+    def _on_signal(self, signum, frame) -> None:
+        self.signal = signal.Signals(signum).name
+
+    def __enter__(self) -> "StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._on_signal) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._old.items():
+            signal.signal(s, handler)
 
 
 def _meta(source, stage, config, metrics) -> dict:
