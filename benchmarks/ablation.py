@@ -51,8 +51,9 @@ VARIANTS = (
             "TAM output MLP after the max (the previous default)"),
     Variant("pcm_no_residual", "mambaplace", ("model.cell.pcm_residual=false",), S1,
             "PCM blocks Mamba(LN(x)) without the residual (as the release)"),
-    Variant("pcm_1_block", "mambaplace", ("model.cell.pcm_blocks=1",), S1, "one PCM block"),
-    Variant("no_tam_mamba", "mambaplace", ("model.text.tam_mamba=false",), S1,
+    # 3 seeds: at one seed their difference to the defaults was within the spread
+    Variant("pcm_1_block", "mambaplace", ("model.cell.pcm_blocks=1",), S3, "one PCM block"),
+    Variant("no_tam_mamba", "mambaplace", ("model.text.tam_mamba=false",), S3,
             "TAM without its Mamba block (the paper's 'w/o TAM Mamba')"),
     Variant("tam_residual_attention", "mambaplace", ("model.text.tam_residual_attention=true",),
             S1, "TAM sentence layer with the HTM / release residual x + layer(x)"),
@@ -135,6 +136,14 @@ def run_one(v: Variant, seed: int, a) -> dict:
 
 # ----------------------------------------------------------------------------- the table
 
+# The paper's KITTI360Pose numbers (Tables I and II), printed beside ours for reference only:
+# R@1/3/5 and localization recall at top-1 within 5/10/15 m.
+PAPER = {"val": {"Text2Loc": ((0.31, 0.54, 0.64), (0.37, 0.57, 0.63)),
+                 "MambaPlace": ((0.35, 0.61, 0.72), (0.45, 0.62, 0.68))},
+         "test": {"Text2Loc": ((0.28, 0.49, 0.58), (0.33, 0.48, 0.52)),
+                  "MambaPlace": ((0.31, 0.53, 0.62), (0.38, 0.52, 0.55))}}
+
+
 def _fmt(xs) -> str:
     xs = np.asarray(xs, np.float64)
     return f"{xs[0]:.3f}" if len(xs) == 1 else f"{xs.mean():.3f} ± {xs.std(ddof=1):.3f}"
@@ -171,6 +180,10 @@ def table(results_dir: Path) -> str:
             lines.append(f"| `{v.name}` | {v.what} ({budget} epochs) | {len(rs)} | "
                          f"{rs[0]['params_coarse']:,} | " + " | ".join(rr) +
                          f" | {loc5} | {loc} | {err} | " + " | ".join(diag) + " |")
+        for name, (rr, loc) in PAPER[split].items():
+            lines.append(f"| *paper: {name} on KITTI360Pose* | | | | " + " | ".join(
+                f"{v:.2f}" for v in rr) + f" | {loc[0]:.2f} | " + "/".join(
+                f"{v:.2f}" for v in loc) + " | | | |")
         lines.append("")
     return "\n".join(lines)
 
