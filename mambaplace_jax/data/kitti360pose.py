@@ -30,7 +30,6 @@ the pose-cell offsets, which is what that older code trained on, and are counted
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from pathlib import Path
 from typing import Callable, Iterator, Optional
@@ -298,17 +297,7 @@ def _load_list(path: Path, what: str, limit: int) -> list:
 def _load_neighbors(path: Path, cell_ids: set[str], skip_invalid: bool
                     ) -> tuple[dict[str, dict[str, Optional[str]]], int]:
     """A ``direction/<scene>.json`` table -> (neighbours, dropped links); unknown ids are errors."""
-    try:
-        size = path.stat().st_size
-        if size > MAX_DIRECTION_JSON_BYTES:
-            raise DataError(str(path), "file", "json", f"{size} bytes; the import limit is "
-                            f"{MAX_DIRECTION_JSON_BYTES} (a few hundred bytes per cell)")
-        table = json.loads(path.read_bytes())
-    except OSError as e:
-        raise DataError(str(path), "file", "read", f"cannot read: {e.strerror or e}") from None
-    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, int digits
-        raise DataError(str(path), "file", "json",
-                        f"corrupt JSON: {' '.join(str(e).split())[:200]}") from None
+    table = store.read_json_file(path, MAX_DIRECTION_JSON_BYTES, "file")
     if not isinstance(table, dict):
         raise DataError(str(path), "file", "json",
                         f"expected an object cell id -> neighbours, got {type(table).__name__}")

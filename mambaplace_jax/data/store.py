@@ -29,7 +29,7 @@ import re
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Iterable, Optional
+from typing import Any, Iterable, Optional
 
 import numpy as np
 
@@ -523,18 +523,24 @@ def read_manifest(path: str | os.PathLike) -> dict:
         raise DataError(str(root), "dataset", MANIFEST,
                         "not a mambaplace dataset (no manifest); create one with "
                         "`mambaplace make-synthetic` or `mambaplace import-kitti360pose`")
-    try:
-        size = mf.stat().st_size
-        if size > MAX_MANIFEST_BYTES:
-            raise DataError(str(mf), "manifest", "json", f"{size} bytes: far larger than a "
-                            f"manifest (limit {MAX_MANIFEST_BYTES}); not a mambaplace dataset")
-        manifest = json.loads(mf.read_bytes())
-    except OSError as e:
-        raise DataError(str(mf), "manifest", "json", f"cannot read: {e.strerror or e}") from None
-    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, huge ints
-        raise DataError(str(mf), "manifest", "json",
-                        f"corrupt manifest: {' '.join(str(e).split())[:200]}") from None
+    manifest = read_json_file(mf, MAX_MANIFEST_BYTES, "manifest")
     return check_manifest(manifest, str(mf))
+
+
+def read_json_file(path: Path, limit: int, record: str) -> Any:
+    """The JSON of a file of at most ``limit`` bytes; a one-line ``DataError`` otherwise (too
+    large, unreadable, not JSON, nested deeper than the parser allows)."""
+    try:
+        size = path.stat().st_size
+        if size > limit:
+            raise DataError(str(path), record, "json", f"{size} bytes: far larger than a "
+                            f"{record} (limit {limit})")
+        return json.loads(path.read_bytes())
+    except OSError as e:
+        raise DataError(str(path), record, "json", f"cannot read: {e.strerror or e}") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, huge ints
+        raise DataError(str(path), record, "json",
+                        f"corrupt JSON: {' '.join(str(e).split())[:200]}") from None
 
 
 # ----------------------------------------------------------------------------- write

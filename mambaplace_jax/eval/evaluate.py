@@ -22,7 +22,7 @@ import json
 import sys
 
 from mambaplace_jax.errors import UserError, user_message, warn
-from mambaplace_jax.eval import guards, pipeline, plots
+from mambaplace_jax.eval import pipeline, plots
 from mambaplace_jax.eval.workdir import data_dir, load_workdir
 
 

@@ -13,13 +13,13 @@ fix is one ``UserError`` line.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mambaplace_jax.errors import UserError, one_line
+from mambaplace_jax.data import store
+from mambaplace_jax.errors import UserError
 
 MAX_JSON_BYTES = 64 << 20  # config.json / tokenizer.json are kilobytes; this is not one
 
@@ -33,15 +33,10 @@ def _fresh_hint(path: Path) -> str:
 
 
 def _read_json(path: Path) -> Any:
-    size = path.stat().st_size
-    if size > MAX_JSON_BYTES:
-        raise UserError(f"{path}: corrupt {path.name} ({size} bytes, far larger than one); "
-                        f"{_fresh_hint(path.parent)}")
     try:
-        return json.loads(path.read_bytes())
-    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, deep nesting
-        raise UserError(f"{path.parent}: corrupt {path.name} ({one_line(e)[:160]}); "
-                        f"{_fresh_hint(path.parent)}") from None
+        return store.read_json_file(path, MAX_JSON_BYTES, path.name)
+    except store.DataError as e:
+        raise UserError(f"corrupt {path.name} ({e}); {_fresh_hint(path.parent)}") from None
 
 
 def check_workdir(workdir: str | Path) -> None:
