@@ -32,9 +32,12 @@ Coarse text descriptor (``__call__``, L2-normalized), by family:
   nor Text2Loc has any layer after the pool. Choices: ``none`` (no head, as the released code;
   the default), ``per_hint`` (``out_mlp`` on each sentence before the max) and ``after_pool``
   (``out_mlp`` on the pooled vector, our first reading). The ablation in RESULTS.md
-  (``benchmarks/ablation.py``) measured ``after_pool`` far behind: a head after the pool puts the
-  text embeddings in a subspace of their own (low cosine with their cells) and fits the in-batch
-  loss without ranking the map. ``out_mlp`` is Linear -> ReLU -> Linear, no BatchNorm.
+  (``benchmarks/ablation.py``, 3 seeds, val / test R@5) measured ``after_pool`` far behind
+  (0.631 / 0.348 against 0.899 / 0.582 for ``none``): a head after the pool puts the text
+  embeddings apart from their cells (cosine 0.31 against 0.48) and fits the training scenes
+  without transferring. ``per_hint`` ties ``none`` on val (0.897) and is ahead on test (0.622)
+  with 4 % more parameters; ``none`` stays the default, chosen on val. ``out_mlp`` is
+  Linear -> ReLU -> Linear, no BatchNorm.
 """
 
 from __future__ import annotations
