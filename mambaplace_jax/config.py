@@ -3,7 +3,8 @@
 Sections: ``data`` (where the dataset comes from and batch shapes), ``model`` (family, sizes,
 mixers; read by ``mambaplace_jax.models``), ``train`` (one sub-section per stage) and ``eval``.
 Sizes: ``tiny`` (tests: trains on the tiny city in seconds), ``small`` (the CPU default),
-``paper`` (the published dimensions and hyperparameters, reference C).
+``paper`` (the published dimensions and hyperparameters: the training commands of the
+MambaPlace / Text2Loc READMEs and their ``args.py`` defaults).
 """
 
 from __future__ import annotations

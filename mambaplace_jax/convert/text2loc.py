@@ -1,9 +1,10 @@
 """``mambaplace convert-text2loc coarse.pth fine.pth --out W``: the released Text2Loc weights as a
 work dir that ``mambaplace evaluate --workdir W`` and ``mambaplace localize`` load.
 
-The released files are plain ``OrderedDict`` state dicts without T5 (reference C.1, E.2, E.3).
+The released files are plain ``OrderedDict`` state dicts without T5 (``torch.save`` of the
+model's ``state_dict()`` with the T5 keys removed, in Text2Loc's ``training/coarse.py`` / ``fine.py``).
 Sizes are read off the tensors (``infer_sizes``); what the weights cannot tell is taken from the
-reference's training defaults (reference B.2, B.4, B.5): 4 attention heads everywhere, all four
+training defaults of Text2Loc's ``training/args.py``: 4 attention heads everywhere, all four
 object features, 28 object slots. The config is ``base_config("text2loc", "paper")`` with those
 sizes, the ``t5`` text backbone (T5 width = the ``intra_module`` width), ``class_embed=False``
 (PointNet++ class features) and ``reference_quirks=True`` (the checkpoints were trained without

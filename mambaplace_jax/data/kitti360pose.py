@@ -44,7 +44,7 @@ from mambaplace_jax.errors import UserError
 
 _MISSING = object()
 
-# Import limits, checked before a record is walked. KITTI360Pose (reference A.1-A.3; the
+# Import limits, checked before a record is walked. KITTI360Pose (Text2Pos' prepared pickles; the
 # released files are not in this repository, so these are the published sizes, not measurements)
 # has 9 scenes with ~43k poses in all and cells per scene in the thousands; a cell holds at most a
 # few hundred objects, an object (cropped to its 30 m cell) of the order of 10^5 points, and a pose
