@@ -103,7 +103,8 @@ def test_non_finite_states_are_never_written_nor_restored(tmp_path, monkeypatch)
     with pytest.raises(CheckpointError, match="non-finite"):
         ck.restore(3, good)
     state, meta = ck.restore(1, good)
-    np.testing.assert_array_equal(state["w"], 1.0) and meta == {"x": 1}
+    np.testing.assert_array_equal(state["w"], 1.0)
+    assert meta == {"x": 1}
     ck.close()
 
 

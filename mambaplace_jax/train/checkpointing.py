@@ -99,6 +99,7 @@ class Checkpointer:
             preservation_policy=policies.AnyPreservationPolicy(keep_policies))
         self._manager = ocp.CheckpointManager(self.directory, item_names=("state", "meta"),
                                               options=options)
+        self._verified: set[int] = set()  # steps already hashed by this instance
 
     def step_dir(self, step: int) -> Path:
         return Path(self.directory) / str(step)
@@ -147,7 +148,11 @@ class Checkpointer:
         return ([first] if first is not None else []) + rest
 
     def verify(self, step: int) -> None:
-        """Raise ``CheckpointError`` when the files of ``step`` differ from its checksums."""
+        """Raise ``CheckpointError`` when the files of ``step`` differ from its checksums.
+
+        Hashed once per instance: ``restore_meta`` then ``restore`` of one step read it once."""
+        if step in self._verified:
+            return
         d = self.step_dir(step)
         path = d / CHECKSUMS
         if not path.exists():
@@ -164,6 +169,7 @@ class Checkpointer:
                 how = (f"{got[name][0]} bytes, {size} when saved" if got[name][0] != size
                        else "same size, other sha256")
                 raise CheckpointError(f"{d / name} has changed since it was saved ({how})")
+        self._verified.add(step)
 
     def restore_meta(self, step: int) -> dict:
         self.verify(step)
