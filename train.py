@@ -15,10 +15,12 @@ import sys
 
 from mambaplace_jax.errors import ArgumentParser, UserError, run_main  # light: no JAX
 
+STAGES = ("pointnet", "coarse", "fine")  # models.STAGES, which imports JAX (a test checks)
+
 
 def main(argv=None) -> int:
     p = ArgumentParser(prog="train.py", description=__doc__.splitlines()[0])
-    p.add_argument("--stage", required=True, choices=["pointnet", "coarse", "fine"])
+    p.add_argument("--stage", required=True, choices=STAGES)
     p.add_argument("--config", default="configs/mambaplace.py",
                    help="config file, optionally with a size: configs/text2loc.py:paper")
     p.add_argument("--workdir", default=None, help="default: runs/<family>-<size>")
@@ -44,14 +46,8 @@ def _train(args, overrides: list[str]) -> int:
 
     from mambaplace_jax.train import loop
 
-    try:
-        loop.train_and_evaluate(config, workdir, args.stage, resume=args.resume)
-    except loop.TrainingError as e:
-        print(f"train.py: {e}", file=sys.stderr)
-        return 3
-    except loop.Preempted as e:  # SIGTERM / SIGINT: a checkpoint was saved
-        print(f"train.py: {e}", file=sys.stderr)
-        return 4
+    # A non-finite loss (exit 3) and SIGTERM / SIGINT (exit 4) are UserErrors too (run_main).
+    loop.train_and_evaluate(config, workdir, args.stage, resume=args.resume)
     return 0
 
 

@@ -82,17 +82,16 @@ def commands(v: Variant, seed: int, workdir: Path, a) -> list[list[str]]:
 
 def param_count(workdir: Path) -> int:
     """Parameters of the coarse model in the work dir's config."""
+    import jax
     import ml_collections
-    from flax import nnx
 
+    from mambaplace_jax import workdir as wd
     from mambaplace_jax.data import text
-    from mambaplace_jax.train import loop
 
-    config = ml_collections.ConfigDict(json.loads((workdir / "config.json").read_text()))
-    vocab = text.WordTokenizer.from_json((workdir / "tokenizer.json").read_text()).vocab_size
-    model = nnx.eval_shape(lambda: loop.build_stage_model(config, "coarse", vocab))
-    return int(sum(np.prod(x.shape) for x in __import__("jax").tree.leaves(
-        nnx.state(model, nnx.Param))))
+    config = ml_collections.ConfigDict(json.loads((workdir / wd.CONFIG_FILE).read_text()))
+    vocab = text.WordTokenizer.from_json((workdir / wd.TOKENIZER_FILE).read_text()).vocab_size
+    _, model = wd.abstract_model(config, "coarse", vocab)
+    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(model["params"])))
 
 
 def run_one(v: Variant, seed: int, a) -> dict:

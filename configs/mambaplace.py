@@ -1,4 +1,7 @@
-"""The `mambaplace` family (see DESIGN.md). `--config configs/mambaplace.py:SIZE`, SIZE tiny | small | paper."""
+"""The `mambaplace` family: the paper's model (README.md, "Model families and configs").
+
+`--config configs/mambaplace.py:SIZE`, SIZE tiny | small | paper.
+"""
 
 from mambaplace_jax.config import base_config
 

@@ -1,4 +1,7 @@
-"""The `text2loc` family (see DESIGN.md). `--config configs/text2loc.py:SIZE`, SIZE tiny | small | paper."""
+"""The `text2loc` family: the Text2Loc baseline (README.md, "Model families and configs").
+
+`--config configs/text2loc.py:SIZE`, SIZE tiny | small | paper.
+"""
 
 from mambaplace_jax.config import base_config
 

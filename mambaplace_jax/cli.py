@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from mambaplace_jax.errors import ArgumentParser, UserError, run_main  # noqa: F401 (re-exported)
+from mambaplace_jax.errors import ArgumentParser, run_main
 
 
 def _call(target: str):

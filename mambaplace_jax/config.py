@@ -17,9 +17,10 @@ from typing import Any, Sequence
 
 import ml_collections
 
-from mambaplace_jax.errors import UserError
-
-FAMILIES = ("mambaplace", "mambaplace_release", "text2loc")
+from mambaplace_jax import config_keys
+from mambaplace_jax.errors import ConfigError, one_line
+from mambaplace_jax.models import config as model_config
+from mambaplace_jax.models.config import FAMILIES
 SIZES = ("tiny", "small", "paper")
 
 
@@ -137,10 +138,6 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
 
 # ----------------------------------------------------------------------------- loading + overrides
 
-class ConfigError(UserError, ValueError):
-    """A config file or override that does not fit the schema."""
-
-
 def load_config_file(spec: str) -> ml_collections.ConfigDict:
     """``path/to/file.py`` or ``path/to/file.py:arg``; the file defines ``get_config([arg])``."""
     path, _, arg = spec.partition(":")
@@ -163,7 +160,7 @@ def load_config_file(spec: str) -> ml_collections.ConfigDict:
         raise ConfigError(f"--config {spec}: {e}") from None
     except (ValueError, TypeError, KeyError) as e:  # e.g. a size get_config does not know
         raise ConfigError(f"--config {spec}: get_config({arg!r}) failed: "
-                          f"{' '.join(str(e).split()) or type(e).__name__}") from None
+                          f"{one_line(e) or type(e).__name__}") from None
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"--config {spec}: get_config() returned a {type(config).__name__}, "
                           "not an ml_collections.ConfigDict")
@@ -255,9 +252,10 @@ _STRING = ("data.dir", "data.cache_dir", "model.text.t5_dir", "train.pointnet_ch
 
 
 def _enums() -> dict[str, tuple]:
-    from mambaplace_jax.data.synthetic import PRESETS
-    from mambaplace_jax.models import config as mc
+    from mambaplace_jax.data.synthetic import PRESETS  # heavy (scipy); only when validating
     from mambaplace_jax.nn.ssm import SCAN_MODES
+
+    mc = model_config
 
     return {"size": SIZES, "data.preset": tuple(PRESETS), "model.family": FAMILIES,
             "model.scan_mode": ("",) + tuple(SCAN_MODES), "model.text.backbone": mc.BACKBONES,
@@ -336,7 +334,8 @@ def validate(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     for key in ("eval.retrieval_k", "eval.localization_k"):
         if max(_get(config, key)) > k_max:
             raise _bad(key, tuple(_get(config, key)), f"each k must be at most max(eval.top_k) = "
-                       f"{k_max} (the number of cells retrieved); raise --config.eval.top_k")
+                       f"{k_max} (the number of cells retrieved); raise "
+                       f"{config_keys.flag(config_keys.TOP_K)}")
     _check_heads(config)
     _check_model_config(config)
     return config
@@ -344,8 +343,6 @@ def validate(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
 def _check_heads(config) -> None:
     """Attention heads split the width they attend over; Mamba-2 heads split expand * width."""
-    from mambaplace_jax.models.config import FINE_FUSION
-
     m = config.model
     t = m.text
     pairs = []  # (width key, heads key, used)
@@ -353,7 +350,7 @@ def _check_heads(config) -> None:
     pairs.append(("model.coarse_embed_dim", "model.text.inter_heads", t.inter_layers > 0))
     pairs.append(("model.coarse_embed_dim", "model.cell.heads",
                   m.family == "text2loc" and m.cell.transformer_layers > 0))
-    fusion = m.fine.fusion or FINE_FUSION[m.family]
+    fusion = m.fine.fusion or model_config.FINE_FUSION[m.family]
     pairs.append(("model.fine_embed_dim", "model.fine.heads",
                   fusion == "ccam" or m.fine.decoder_layers > 0))
     for width, heads, used in pairs:
@@ -365,16 +362,15 @@ def _check_heads(config) -> None:
         inner = m.mamba2.expand * m.coarse_embed_dim
         if inner % m.mamba2.headdim:
             raise ConfigError(
-                f"--config.model.mamba2.headdim={m.mamba2.headdim} does not divide "
-                f"--config.model.mamba2.expand x --config.model.coarse_embed_dim = {inner}")
+                f"{config_keys.flag(config_keys.MAMBA2_HEADDIM, m.mamba2.headdim)} does not divide "
+                f"{config_keys.flag(config_keys.MAMBA2_EXPAND)} x "
+                f"{config_keys.flag(config_keys.COARSE_EMBED_DIM)} = {inner}")
 
 
 def _check_model_config(config) -> None:
     """What ``ModelConfig`` refuses (a ValueError there) as a ConfigError here."""
-    from mambaplace_jax.models.config import ModelConfig
-
     vocab = 1 if config.model.text.backbone == "embedding" else None
     try:
-        ModelConfig.from_config(config.model, vocab_size=vocab)
+        model_config.ModelConfig.from_config(config.model, vocab_size=vocab)
     except (ValueError, TypeError, KeyError) as e:
-        raise ConfigError(f"model config: {' '.join(str(e).split()) or type(e).__name__}") from None
+        raise ConfigError(f"model config: {one_line(e) or type(e).__name__}") from None

@@ -1,8 +1,12 @@
-"""Errors the user can fix: the CLI and train.py print them as one line and exit with code 2.
+"""Errors the user can fix, all of one hierarchy, and the one handler both entry points share.
 
-``run_main(prog, fn)`` is the one handler both entry points share: a ``UserError``, an
-``OSError`` (a disk, a folder, a link, a read-only file system) or a ``MemoryError`` becomes
-``<prog>: error: <one line>`` on stderr and exit code 2; anything else is a bug and traces back.
+Every user-facing error subclasses ``UserError`` (the specific ones, e.g.
+``kitti360pose.SourceLayoutError`` or ``guards.NonFiniteOutputError``, subclass one of the kinds
+below). ``run_main(prog, fn)`` turns a ``UserError``, an ``OSError`` (a disk, a folder, a link, a
+read-only file system) or a ``MemoryError`` into one line on stderr and the error's
+``exit_code``: ``<prog>: error: <one line>`` and 2 for most, ``<prog>: <one line>`` and 3 for a
+run stopped by a non-finite loss (``TrainingError``), 4 for one stopped by SIGTERM / SIGINT after
+saving a checkpoint (``Preempted``). Anything else is a bug and traces back.
 Light on purpose (standard library only): ``mambaplace --help`` must not import JAX.
 """
 
@@ -20,15 +24,68 @@ _ANSI = re.compile(r"\x1b\[[0-?]*[ -/]*[@-~]|\x1b\][^\x07\x1b]*(?:\x07|\x1b\\)|\
 class UserError(Exception):
     """Bad arguments, data, config or work dir; the message says what to do."""
 
+    exit_code = 2
+    label = "error: "  # after "<prog>: " on stderr
+
+
+class ConfigError(UserError, ValueError):
+    """A config file or override that does not fit the schema."""
+
+
+class DataError(UserError, ValueError):
+    """Bad input data; the message names the file, the record and the field."""
+
+    def __init__(self, file: str, record: str, field: str, message: str):
+        self.file, self.record, self.field, self.message = str(file), record, field, message
+        ValueError.__init__(self, f"{file}: {record}: field {field!r}: {message}")
+
+
+class OutputError(UserError, FileExistsError):
+    """``--out`` names something that must not be replaced (a file, a link, a folder not ours)."""
+
+
+class ConversionError(UserError, ValueError):
+    """A PyTorch state dict does not fit a module. Attributes list the offending keys.
+
+    Attributes:
+      unused: source keys (after rename) that nothing consumed.
+      missing: torch keys the module needs that the source lacks.
+      mismatched: (torch key, source shape, transformed shape, target shape) tuples.
+    """
+
+    def __init__(self, message: str, *, unused=(), missing=(), mismatched=()):
+        super().__init__(message)
+        self.unused = list(unused)
+        self.missing = list(missing)
+        self.mismatched = list(mismatched)
+
+
+class CheckpointError(UserError):
+    """A checkpoint step that cannot be used (changed files, unreadable, non-finite arrays)."""
+
+
+class TrainingError(UserError, RuntimeError):
+    """The run cannot go on (e.g. a non-finite loss); the last good checkpoint is kept."""
+
+    exit_code, label = 3, ""
+
+
+class Preempted(UserError, RuntimeError):
+    """SIGTERM / SIGINT stopped the run after saving a checkpoint; ``--resume`` continues it."""
+
+    exit_code, label = 4, ""
+
 
 def strip_ansi(text: str) -> str:
     """``text`` without terminal escape codes (libraries colour their messages)."""
     return _ANSI.sub("", text)
 
 
-def one_line(error: BaseException | str) -> str:
-    """The message on one line (some library messages span several), without escape codes."""
-    return " ".join(strip_ansi(str(error)).split())
+def one_line(error: BaseException | str, limit: int | None = None) -> str:
+    """The message on one line (some library messages span several), without escape codes;
+    cut to ``limit`` characters (ending in "...") when given."""
+    msg = " ".join(strip_ansi(str(error)).split())
+    return msg if limit is None or len(msg) <= limit else msg[:limit - 3] + "..."
 
 
 def _os_message(e: OSError) -> str:
@@ -53,12 +110,13 @@ def user_message(error: BaseException) -> str | None:
 
 
 def run_main(prog: str, fn: Callable[[], int | None]) -> int:
-    """Run ``fn``; a user error prints ``<prog>: error: <one line>`` and returns 2."""
+    """Run ``fn``; a user error prints ``<prog>: error: <one line>`` and returns its exit code."""
     try:
         return int(fn() or 0)
     except (UserError, OSError, MemoryError) as e:
-        print(f"{prog}: error: {user_message(e)}", file=sys.stderr, flush=True)
-        return 2
+        label, code = (e.label, e.exit_code) if isinstance(e, UserError) else ("error: ", 2)
+        print(f"{prog}: {label}{user_message(e)}", file=sys.stderr, flush=True)
+        return code
 
 
 def warn(prog: str, message: str) -> None:

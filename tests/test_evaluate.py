@@ -12,13 +12,15 @@ import numpy as np
 import pytest
 
 from mambaplace_jax import cli
+from mambaplace_jax.errors import UserError
 from mambaplace_jax import config as cfg
 from mambaplace_jax.data import batching, store, text
 from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.eval import localize as loc
 from mambaplace_jax.eval import pipeline, plots
 from mambaplace_jax.eval.workdir import load_workdir
-from mambaplace_jax.train import loop, steps
+from mambaplace_jax.models import merge
+from mambaplace_jax.train import loop
 
 REPO = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -61,7 +63,7 @@ def _eager_first_batches(wd, data):
     """Cell and text embeddings of the first batch of each with the un-jitted, unsharded model
     (the same batches as evaluate draws)."""
     c = wd.config
-    model = steps.merge(wd.coarse.graphdef, wd.coarse.params, wd.coarse.rest)
+    model = merge(wd.coarse.graphdef, wd.coarse.params, wd.coarse.rest)
     bs, common = c.eval.batch_size, dict(seed=c.seed, num_points=c.data.num_points,
                                          max_objects=c.data.max_objects_coarse)
     cells = next(batching.BatchIterator(data, "cells", bs, **common))
@@ -124,7 +126,7 @@ def test_evaluate_json_matches_independent_recomputation(workdirs, tiny_city, ca
         tokens=text.HintTokens.from_tokenizer(wd.tokenizer, fc.data.token_len),
         num_points=fc.data.num_points, max_objects=fc.data.max_objects_fine, cells=cells,
         order="stored")
-    fine = steps.merge(wd.fine.graphdef, wd.fine.params, wd.fine.rest)
+    fine = merge(wd.fine.graphdef, wd.fine.params, wd.fine.rest)
     pred = np.asarray(fine(batch))
     world = np.array([data.cell_bbox_w[c][:2] + p * 30.0 for c, p in zip(cells, pred)])
     np.testing.assert_allclose(r.pred_w.reshape(-1, 2)[:bs], world, rtol=0, atol=1e-3)
@@ -216,7 +218,7 @@ def test_split_hints():
     assert hints == [f"h{i}." for i in range(6)] and "first 6" in warn[0]
     hints, warn = loc.split_hints("1. 2. 3. 4. 5. 6.")
     assert len(hints) == 6 and warn == []
-    with pytest.raises(cli.UserError):
+    with pytest.raises(UserError):
         loc.split_hints("  \n ")
 
 

@@ -1,5 +1,6 @@
 """Mamba mixers against PyTorch oracles: mambapy 1.2.0 ``MambaBlock`` (Mamba-1) and HF
-transformers' ``Mamba2Mixer`` torch path (Mamba-2), weights copied via ``TORCH_LAYOUT``.
+transformers' ``Mamba2Mixer`` torch path (Mamba-2), weights loaded through the converter real
+checkpoints take (``convert.load_torch_state``; gradients mapped back by ``torch_param_table``).
 
 float64 traps handled here:
 * mambapy computes ``A = -exp(A_log.float())`` and ``D.float()`` in float32 even in a float64
@@ -18,7 +19,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from mambaplace_jax.nn.mamba import Mamba, Mamba2, load_torch_state_dict
+from mambaplace_jax.convert import load_torch_state, torch_param_table
+from mambaplace_jax.nn.mamba import Mamba, Mamba2
 
 torch = pytest.importorskip("torch")
 pytestmark = pytest.mark.torch
@@ -58,14 +60,23 @@ def _torch_forward_and_grads(module, x, weight):
     return y.detach().numpy(), grads, xt.grad.numpy()
 
 
-def _compare_grads(layout, torch_grads, jax_grads, tol, skip=()):
-    for name, (path, transform) in layout.items():
+def _load(module, state_dict):
+    """Strictly, keeping the state dict's dtype (float64 oracles give float64 parameters)."""
+    dtype = next(iter(state_dict.values())).dtype
+    return load_torch_state(module, state_dict, dtype=dtype)
+
+
+def _compare_grads(module, torch_grads, jax_grads, tol, skip=()):
+    table = torch_param_table(module)
+    assert set(table) == set(torch_grads)
+    for name, (path, transform) in table.items():
         if name in skip:
             continue
         g = jax_grads
         for attr in path:
             g = g[attr]
-        np.testing.assert_allclose(g[...], transform(torch_grads[name]), rtol=tol, atol=tol, err_msg=name)
+        want = transform(torch_grads[name]) if transform is not None else torch_grads[name]
+        np.testing.assert_allclose(g[...], want, rtol=tol, atol=tol, err_msg=name)
 
 
 # ----------------------------------------------------------------------------- Mamba-1
@@ -87,8 +98,7 @@ def _ours_from_mambapy(block, dtype):
     sd = _state_dict_np(block, dtype)
     if dtype == "float64":  # the oracle's float32 A, see the module docstring
         sd["A_log"] = torch.exp(block.A_log.detach().float()).double().log().numpy()
-    load_torch_state_dict(m, sd)
-    return m
+    return _load(m, sd)
 
 
 @pytest.mark.parametrize("dtype,pscan", [("float32", True), ("float32", False), ("float64", False)])
@@ -105,7 +115,7 @@ def test_mamba_matches_mambapy(dtype, pscan):
     tol = TOL[dtype]
     np.testing.assert_allclose(y, y_t, rtol=tol, atol=tol)
     np.testing.assert_allclose(gx, gx_t, rtol=tol, atol=tol)
-    _compare_grads(Mamba.TORCH_LAYOUT, g_t, gs, tol, skip=("A_log", "D") if dtype == "float64" else ())
+    _compare_grads(m, g_t, gs, tol, skip=("A_log", "D") if dtype == "float64" else ())
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
@@ -158,8 +168,7 @@ def _hf_mixer(ngroups):
 
 def _ours_mamba2(ngroups, sd):
     m = Mamba2(16, d_state=8, d_conv=4, expand=2, headdim=8, ngroups=ngroups, scan_mode="sequential", rngs=nnx.Rngs(0))
-    load_torch_state_dict(m, sd)
-    return m
+    return _load(m, sd)
 
 
 def _mamba2_torch_reference(p, u, ngroups, headdim=8, d_state=8, eps=1e-5):
@@ -201,7 +210,7 @@ def test_mamba2_matches_hf_mixer_float32(ngroups):
     tol = TOL["float32"]
     np.testing.assert_allclose(y, y_t, rtol=tol, atol=tol)
     np.testing.assert_allclose(gx, gx_t, rtol=tol, atol=tol)
-    _compare_grads(Mamba2.TORCH_LAYOUT, g_t, gs, tol)
+    _compare_grads(m, g_t, gs, tol)
     # The float64 oracle below agrees with HF in float32, so it is trustworthy.
     p = {k: v.detach() for k, v in mixer.state_dict().items()}
     np.testing.assert_allclose(_mamba2_torch_reference(p, torch.tensor(x), ngroups).numpy(), y_t, rtol=tol, atol=tol)

@@ -1,7 +1,7 @@
 """Text2Loc coarse and fine models vs an independent pure-torch re-statement of the reference.
 
 The torch side below restates Text2Loc's ``CellRetrievalNetwork`` / ``CrossMatch`` forward
-(reference B.1, B.2, B.4, B.5) with torch.nn layers, sequence-first as the originals, from the
+(docs/reference.md, B.1, B.2, B.4, B.5) with torch.nn layers, sequence-first as the originals, from the
 cached T5 features on (T5 itself is not part of the checkpoints). Its state_dict is loaded into our
 models through ``mambaplace_jax.convert`` with the family's rename / ignore tables, strictly.
 PointNet++ follows the CUDA rules (first 32 radius neighbours in index order, the PointConv
@@ -132,7 +132,7 @@ class ObjectEncoder(nn.Module):
 
 
 class LanguageEncoder(nn.Module):
-    """From T5 last_hidden_state (B*6, L, W) on (steps 4-7 of reference B.2)."""
+    """From T5 last_hidden_state (B*6, L, W) on (steps 4-7 of docs/reference.md, B.2)."""
 
     def __init__(self, d, is_fine):
         super().__init__()

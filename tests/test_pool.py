@@ -67,6 +67,8 @@ jax.config.update("jax_disable_most_optimizations", True)
 from mambaplace_jax import config as cfg
 from mambaplace_jax.data import store
 from mambaplace_jax.data.split_view import SplitData
+from mambaplace_jax import workdir
+from mambaplace_jax.models import split_model
 from mambaplace_jax.train import loop, steps
 train = SplitData(store.load_dataset({str(tiny_city)!r}), "train")
 tok = loop.load_tokenizer(__import__("pathlib").Path({str(tmp_path)!r}), train)
@@ -75,10 +77,9 @@ for family, stage in [("mambaplace", "coarse"), ("text2loc", "coarse"),
                       ("mambaplace_release", "coarse"), ("mambaplace", "fine")]:
     c = cfg.base_config(family, "tiny")
     it = loop.make_iterator(stage, train, c, tok, train=True, batch_size=8, seed=0)
-    graphdef, params, rest = steps.split_model(loop.build_stage_model(c, stage, tok.vocab_size))
+    graphdef, params, rest = split_model(workdir.build_stage_model(c, stage, tok.vocab_size))
     tx = loop.make_tx(getattr(c.train, stage), params)
-    state = steps.TrainState(step=jax.numpy.zeros((), "int32"), params=params, rest=rest,
-                             opt_state=tx.init(params))
+    state = steps.TrainState.create(params, rest, tx)
     step = jax.jit(steps.make_train_step(graphdef, tx, loop.make_stage(stage, c)))
     losses = []
     for _ in range(5):

@@ -10,7 +10,8 @@ import pytest
 from flax import nnx
 
 from mambaplace_jax.nn import ssm
-from mambaplace_jax.nn.mamba import Mamba, Mamba2, load_torch_state_dict
+from mambaplace_jax.convert import ConversionError, load_torch_state
+from mambaplace_jax.nn.mamba import Mamba, Mamba2
 
 MODES = ssm.SCAN_MODES
 TOL = {np.float32: 1e-5, np.float64: 1e-10}
@@ -287,7 +288,7 @@ def test_mamba_reference_init():
     np.testing.assert_array_equal(m2.norm.weight[...], 1.0)
 
 
-def test_load_torch_state_dict_is_strict_and_transposes():
+def test_mamba_loads_through_the_converter_strictly_and_transposed():
     m = Mamba(16, d_state=4, rngs=nnx.Rngs(0))
     rng = np.random.default_rng(0)
     sd = {
@@ -302,10 +303,12 @@ def test_load_torch_state_dict_is_strict_and_transposes():
         "out_proj.weight": rng.normal(size=(16, 32)),
     }
     sd = {k: v.astype(np.float32) for k, v in sd.items()}
-    load_torch_state_dict(m, sd)
+    load_torch_state(m, sd)
     np.testing.assert_array_equal(m.in_proj.kernel[...], sd["in_proj.weight"].T)
     np.testing.assert_array_equal(m.conv1d.kernel[:, 0, :], sd["conv1d.weight"][:, 0, :].T)
-    with pytest.raises(KeyError, match="missing"):
-        load_torch_state_dict(m, {k: v for k, v in sd.items() if k != "D"})
-    with pytest.raises(ValueError, match="does not fit"):
-        load_torch_state_dict(m, {**sd, "D": np.zeros(31, np.float32)})
+    with pytest.raises(ConversionError, match="missing") as e:
+        load_torch_state(m, {k: v for k, v in sd.items() if k != "D"})
+    assert e.value.missing == ["D"]
+    with pytest.raises(ConversionError) as e:
+        load_torch_state(m, {**sd, "D": np.zeros(31, np.float32)})
+    assert [k for k, *_ in e.value.mismatched] == ["D"]

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from mambaplace_jax.convert.torch_state import torch_param_table, torch_state_dict
+from mambaplace_jax.nn.torch_state import torch_param_table, torch_state_dict
 from mambaplace_jax.text.feature_cache import T5FeatureCache
 from mambaplace_jax.text.t5 import (T5CheckpointNotFoundError, T5Config, T5Encoder,
                                     load_t5_encoder, relative_position_bucket)
@@ -98,7 +98,7 @@ def test_missing_directory_and_missing_weights_say_what_to_download(tmp_path):
     with pytest.raises(T5CheckpointNotFoundError) as e:
         load_t5_encoder(tmp_path / "nope")
     msg = str(e.value)
-    assert "t5-large" in msg and "--config.text.t5_dir" in msg and "model.safetensors" in msg
+    assert "t5-large" in msg and "--config.model.text.t5_dir" in msg and "model.safetensors" in msg
     assert isinstance(e.value, FileNotFoundError)
     (tmp_path / "config.json").write_text(json.dumps({"d_model": 8}))
     with pytest.raises(T5CheckpointNotFoundError, match="holds no weights"):
@@ -434,5 +434,5 @@ def test_feature_cache_detects_a_corrupt_shard(ckpt, tmp_path, damage, caplog):
 
 
 def test_feature_cache_needs_a_checkpoint(tmp_path):
-    with pytest.raises(T5CheckpointNotFoundError, match="--config.text.t5_dir"):
+    with pytest.raises(T5CheckpointNotFoundError, match="--config.model.text.t5_dir"):
         T5FeatureCache(tmp_path / "cache", tmp_path / "missing", max_length=8)

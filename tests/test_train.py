@@ -17,9 +17,11 @@ import pytest
 from mambaplace_jax import config as cfg
 from mambaplace_jax.data import store
 from mambaplace_jax.data.split_view import SplitData
+from mambaplace_jax import workdir
+from mambaplace_jax.models import split_model
 from mambaplace_jax.train import loop, steps
-from mambaplace_jax.train.checkpointing import Checkpointer
-from mambaplace_jax.train.sharding import replicate, shard_batch
+from mambaplace_jax.checkpointing import Checkpointer
+from mambaplace_jax.parallel import replicate, shard_batch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -36,11 +38,10 @@ def _setup(tiny_city, tmp_path, stage="coarse", family="mambaplace"):
     tok = loop.load_tokenizer(tmp_path, train)
     it = loop.make_iterator(stage, train, config, tok, train=True,
                             batch_size=getattr(config.train, stage).batch_size, seed=0)
-    model = loop.build_stage_model(config, stage, tok.vocab_size)
-    graphdef, params, rest = steps.split_model(model)
+    model = workdir.build_stage_model(config, stage, tok.vocab_size)
+    graphdef, params, rest = split_model(model)
     tx = loop.make_tx(getattr(config.train, stage), params)
-    state = steps.TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
-                             opt_state=tx.init(params))
+    state = steps.TrainState.create(params, rest, tx)
     return config, it, graphdef, tx, state
 
 
@@ -86,7 +87,7 @@ def _train_cmd(workdir, data, *extra):
 def _final_params(workdir):
     ck = Checkpointer(str(Path(workdir) / "checkpoints" / "coarse"))
     step = ck.latest_step()
-    path = Path(workdir) / "checkpoints" / "coarse" / str(step) / "state"
+    path = Path(workdir) / "checkpoints" / "coarse" / str(step) / "model"
     import orbax.checkpoint as ocp
 
     tree = ocp.StandardCheckpointer().restore(path)
@@ -214,10 +215,10 @@ def test_pointnet_stage_initializes_the_object_encoder(tiny_city, tmp_path):
     import orbax.checkpoint as ocp
 
     saved = ocp.StandardCheckpointer().restore(
-        tmp_path / "pn" / "checkpoints" / "pointnet" / str(ck.latest_step()) / "state")
+        tmp_path / "pn" / "checkpoints" / "pointnet" / str(ck.latest_step()) / "model")
     config.model.class_embed = False
     config.train.pointnet_checkpoint = str(tmp_path / "pn")
-    model = loop.build_stage_model(config, "coarse", 50)
+    model = workdir.build_stage_model(config, "coarse", 50)
     loop.load_pointnet_into(model, config.train.pointnet_checkpoint, config, log=lambda *_: None)
     from flax import nnx
 

@@ -16,7 +16,7 @@ from mambaplace_jax import config as cfg
 from mambaplace_jax.errors import UserError
 from mambaplace_jax.eval.workdir import load_workdir
 from mambaplace_jax.train import loop
-from mambaplace_jax.train.checkpointing import (CheckpointError, Checkpointer,
+from mambaplace_jax.checkpointing import (CheckpointError, Checkpointer,
                                                 NonFiniteStateError)
 from mambaplace_jax.train.workdir_lock import WorkdirLock
 
@@ -46,7 +46,7 @@ def _copy(trained, tmp_path):
 
 
 def _biggest_state_file(w, step):
-    files = [p for p in (w / "checkpoints" / "coarse" / str(step) / "state").rglob("*")
+    files = [p for p in (w / "checkpoints" / "coarse" / str(step) / "model").rglob("*")
              if p.is_file()]
     return max(files, key=lambda p: p.stat().st_size)
 
@@ -95,15 +95,16 @@ def test_non_finite_states_are_never_written_nor_restored(tmp_path, monkeypatch)
         ck.save(2, {"w": jnp.array([1.0, jnp.nan, 2.0]), "step": jnp.zeros((), jnp.int32)}, {})
     assert ck.steps() == [1]
     # a NaN that reached the disk anyway (bypassing save's check) is refused on restore
-    from mambaplace_jax.train import checkpointing
+    from mambaplace_jax import checkpointing
 
     monkeypatch.setattr(checkpointing, "_all_finite", lambda tree: True)
     ck.save(3, {"w": jnp.array([jnp.inf, 0.0, 0.0]), "step": jnp.zeros((), jnp.int32)}, {})
     monkeypatch.undo()
     with pytest.raises(CheckpointError, match="non-finite"):
         ck.restore(3, good)
-    state, meta = ck.restore(1, good)
+    state, train, meta = ck.restore(1, good)
     np.testing.assert_array_equal(state["w"], 1.0)
+    assert train is None
     assert meta == {"x": 1}
     ck.close()
 

@@ -1,6 +1,7 @@
-"""PyTorch checkpoint -> NNX conversion (strict, table-driven). See `torch_state` for the rules."""
+"""PyTorch checkpoint -> NNX conversion: the `mambaplace convert-text2loc` command (`text2loc`) and
+the strict, table-driven state-dict reader it and `text.t5` share (`nn.torch_state`, re-exported)."""
 
-from .torch_state import (
+from mambaplace_jax.nn.torch_state import (
     CONV,
     TRANSPOSE,
     ConversionError,

@@ -12,10 +12,10 @@ padding masks). Each file is loaded strictly through the family's name tables
 (``models.conversion_kwargs``): every source key is used or explicitly ignored, every target is
 filled, every shape checked.
 
-Work-dir layout written (``train.loop``'s)::
+Work-dir layout written (``mambaplace_jax.workdir``'s)::
 
     config.json, tokenizer.json
-    checkpoints/coarse/0, checkpoints/fine/0   TrainState (step 0, fresh optimizer state) + meta
+    checkpoints/coarse/0, checkpoints/fine/0   the model item (no optimizer state) + meta
 
 It is built in a temporary directory next to ``--out`` and renamed into place, so a failed
 conversion leaves nothing behind. T5 itself is not in the checkpoints: evaluation needs a local
@@ -25,7 +25,6 @@ Hugging Face T5 directory (``--t5-dir``, t5-large for the released files), store
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
@@ -34,22 +33,19 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from mambaplace_jax.errors import UserError
+from mambaplace_jax import workdir as wd
 from mambaplace_jax.config import base_config
-from mambaplace_jax.convert.torch_state import (ConversionError, Match, load_torch_state,
-                                                match_torch_state, state_dict_from_file)
 from mambaplace_jax.data import text
-from mambaplace_jax.models import ModelConfig, conversion_kwargs
-from mambaplace_jax.train import loop, steps
-from mambaplace_jax.train.checkpointing import Checkpointer
+from mambaplace_jax.errors import ConversionError, UserError, one_line
+from mambaplace_jax.models import ModelConfig, conversion_kwargs, split_model
+from mambaplace_jax.nn.torch_state import (Match, load_torch_state, match_torch_state,
+                                           state_dict_from_file)
 
-STAGES = ("coarse", "fine")
 # Attention heads leave no trace in the weights (in_proj is [3d, d] for any head count); the
-# reference trains every layer with 4 (args.py defaults, reference B.2 / B.4 / B.5).
+# reference trains every layer with 4 (args.py defaults, docs/reference.md, B.2 / B.4 / B.5).
 REFERENCE_HEADS = 4
 # Keys that only one stage's checkpoint has: used to recognise swapped files.
 _STAGE_MARKERS = {"coarse": ("obj_inter_module.", "language_encoder.inter_module."),
@@ -250,23 +246,23 @@ def convert_stage(path: str, stage: str, t5_dir: str = ""):
     try:
         sd = state_dict_from_file(path)
     except ConversionError as e:
-        raise UserError(" ".join(str(e).split())) from None
+        raise UserError(one_line(e)) from None
     sizes = infer_sizes(sd, stage)
     config = stage_config(sizes, stage, t5_dir)
     try:
         cfg = ModelConfig.from_config(config.model)
     except ValueError as e:  # e.g. --t5-dir's d_model differs from the checkpoint's T5 width
-        raise UserError(f"{path}: {' '.join(str(e).split())}") from None
+        raise UserError(f"{path}: {one_line(e)}") from None
     try:
-        model = loop.build_stage_model(config, stage, vocab_size=1)
+        model = wd.build_stage_model(config, stage, vocab_size=1)
     except (ValueError, TypeError) as e:  # sizes read off the tensors that build no model
         raise UserError(f"{path}: the sizes read from its tensors ({sizes}) do not build a "
-                        f"Text2Loc {stage} model ({' '.join(str(e).split())})") from None
+                        f"Text2Loc {stage} model ({one_line(e)})") from None
     kwargs = conversion_kwargs(cfg, stage)
     try:
         m = match_torch_state(model, sd, **kwargs)
     except ConversionError as e:
-        raise UserError(f"{path}: {' '.join(str(e).split())}") from None
+        raise UserError(f"{path}: {one_line(e)}") from None
     if m.missing or m.unused or m.mismatched:
         raise UserError(_mismatch_message(path, stage, m, sd, kwargs["rename"]))
     if (msg := _non_finite_message(path, m)) is not None:
@@ -296,17 +292,11 @@ def _check_t5_dir(t5_dir: str) -> str:
 
 
 def _save_stage(root: Path, stage: str, config, model, source: str) -> None:
-    graphdef, params, rest = steps.split_model(model)
-    tx = loop.make_tx(getattr(config.train, stage), params)
-    state = steps.TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
-                             opt_state=tx.init(params))
-    metric, mode = loop.BEST_METRIC[stage]
-    ck = Checkpointer(str(root / "checkpoints" / stage), best_metric=metric, best_mode=mode)
+    _, params, rest = split_model(model)
+    ck = wd.checkpointer(root, stage)
     try:
-        ck.save(0, state, {
-            "iterator": {"epoch": 0, "batch": 0}, "stage": stage, "family": "text2loc",
-            "config": json.loads(config.to_json_best_effort()), "metrics": {},
-            "source": str(Path(source).absolute()), "converted_from": "text2loc"})
+        ck.save(0, wd.model_item(params, rest), wd.meta(
+            stage, config, source=str(Path(source).absolute()), converted_from="text2loc"))
     finally:
         ck.close()
 
@@ -346,10 +336,10 @@ def convert_text2loc(coarse: str, fine: str, out: str, *, t5_dir: str = "", log=
         coarse_config = results["coarse"][0]
         # config.json: the coarse stage's (evaluate reads data / eval settings from it); each
         # checkpoint's meta holds its own stage's config, from which loaders rebuild the model.
-        (tmp / "config.json").write_text(coarse_config.to_json_best_effort(indent=1,
+        (tmp / wd.CONFIG_FILE).write_text(coarse_config.to_json_best_effort(indent=1,
                                                                          sort_keys=True))
         # The t5 backbone does not use a word vocabulary, but work-dir loaders expect one.
-        (tmp / "tokenizer.json").write_text(
+        (tmp / wd.TOKENIZER_FILE).write_text(
             text.WordTokenizer.build(text.all_hint_sentences()).to_json())
         for stage, path in (("coarse", coarse), ("fine", fine)):
             _save_stage(tmp, stage, results[stage][0], results[stage][1], path)

@@ -1,4 +1,6 @@
-"""Training augmentations (reference C.1, C.4): hint direction flips and prototype-based map cloning.
+"""Training augmentations: hint direction flips and prototype-based map cloning.
+
+What the reference does: docs/reference.md, C.1 and C.4.
 
 Flips and hint shuffles are applied by ``batching`` on whole batches; this module holds the
 direction tables and the PMC neighbour search, which depends only on the data and is therefore
@@ -36,7 +38,7 @@ class PMCCandidates:
 
 
 class PMC:
-    """Prototype-based map cloning (reference C.4, T2L ``poses.py`` ``Kitti360FineDataset``).
+    """Prototype-based map cloning (docs/reference.md, C.4, T2L ``poses.py`` ``Kitti360FineDataset``).
 
     A neighbour ``n`` of the pose's best cell is kept when (i) the Chebyshev distance between the
     pose and ``n``'s centre, over ``n``'s bbox width, is < ``threshold`` and (ii) at most

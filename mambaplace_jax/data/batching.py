@@ -8,13 +8,13 @@ fine 16), P points per object (``num_points``, 256), H = 6 hints, T tokens per h
 Object block (kinds "coarse", "fine", "cells")::
 
   xyz                (B, M, P, 3) float32  P points per object sampled WITH replacement from the
-                                           object's full point set (reference A.6 FixedPoints, also
+                                           object's full point set (docs/reference.md, A.6, also
                                            at evaluation), cell-normalized; 0 for padding slots
   rgb                (B, M, P, 3) float32  colours of the same points, [0, 1]
   object_mask        (B, M) bool           True for real objects (the cell's first M objects)
-  object_center      (B, M, 3) float32     mean xyz of the FULL point set (B.1 "position")
-  object_color       (B, M, 3) float32     mean rgb of the full point set (B.1 "color")
-  object_num_points  (B, M) float32        raw point count (B.1 "num"; the model standardizes)
+  object_center      (B, M, 3) float32     mean xyz of the FULL point set (docs/reference.md, B.1)
+  object_color       (B, M, 3) float32     mean rgb of the full point set (docs/reference.md, B.1)
+  object_num_points  (B, M) float32        raw point count (docs/reference.md, B.1; model standardizes)
   object_label       (B, M) int32          CLASSES index; PAD_CLASS (21) for padding
   object_color_label (B, M) int32          reference colour class COLOR_NAMES.index(color_text)
                                            (0..7, the second "gray" anchor 4 maps to 1); padding 5
@@ -39,14 +39,14 @@ Query block (kinds "coarse", "fine"; hints in the order shown to the model)::
                                            (reference fine target, ``--regressor_cell all``)
 
 Kinds:
-  "coarse": each pose with its best cell, objects in stored order (first 28, reference B.4).
+  "coarse": each pose with its best cell, objects in stored order (first 28, docs/reference.md, B.4).
   "fine": each pose with its best cell (or a PMC neighbour), objects in ``stored`` order (as the
     reference's top-k evaluation; our training default too) or ``matched_first`` (matched hint
     objects in hint order, then the rest in stored order: the reference's training and
     validation loaders, which show the ground-truth matching through the order), first 16. For
     top-k evaluation use ``fine_batch`` with explicit cells.
   "cells": the database; every cell of the split in order, object block only.
-  "objects" (PointNet pretraining, reference C.3): every object of the split, keys
+  "objects" (PointNet pretraining, docs/reference.md, C.3): every object of the split, keys
     ``xyz``/``rgb`` (B, P, 3) float32, ``object_label``/``object_color_label``/``object_index``
     (B,) int32, ``valid`` (B,) bool.
 
@@ -56,7 +56,7 @@ mask them. The reference fine stage instead feeds real "pad" objects through the
 ``reference_pad_objects=True`` fills padding slots like that (xyz, rgb, centre, colour, count 8,
 label pad), still with ``object_mask`` False, for parity with the reference fine model.
 
-Augmentations (training; reference C.1/C.4), drawn per sample from the batch's rng:
+Augmentations (training; docs/reference.md, C.1/C.4), drawn per sample from the batch's rng:
   ``shuffle_hints``: a random permutation of the 6 hints (hint-object association is kept);
   ``flip``: independent 50 % x- and y-flips, x <- 1 - x for object points, centres and the pose,
     with east <-> west swapped in the hint directions (north <-> south for y), hence in

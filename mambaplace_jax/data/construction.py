@@ -1,6 +1,6 @@
 """The KITTI360Pose construction rules: cells, poses, descriptions and hint grounding.
 
-A re-statement of the reference preparation code (reference A.3/A.4, ``prepare.py``,
+A re-statement of the reference preparation code (docs/reference.md, A.3/A.4, ``prepare.py``,
 ``descriptions.py``, ``select.py``, ``add_relation.py``) over world-space scene objects, so the
 synthetic city (and anything else that has objects and a trajectory) builds KITTI360Pose-shaped
 scenes by the same rules:

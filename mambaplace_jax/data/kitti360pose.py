@@ -1,6 +1,6 @@
 """Import the released KITTI360Pose pickles into the project's dataset format.
 
-Source layout (reference A.1), read as it is::
+Source layout (docs/reference.md, A.1), read as it is::
 
     SRC/cells/<scene>.pkl       list of Cell (objects: list of Object3d)
     SRC/poses/<scene>.pkl       list of Pose (descriptions: list of 6 DescriptionBestCell)
@@ -39,8 +39,8 @@ import numpy as np
 from mambaplace_jax.data import scene as sm
 from mambaplace_jax.data import store
 from mambaplace_jax.data import unpickle
-from mambaplace_jax.data.store import DataError
-from mambaplace_jax.errors import UserError
+from mambaplace_jax.errors import DataError
+from mambaplace_jax.errors import UserError, one_line
 
 _MISSING = object()
 
@@ -157,7 +157,7 @@ def _array(v, shape: tuple[Optional[int], ...], field: str, dtype=np.float64) ->
     try:
         arr = np.asarray(v)
     except (ValueError, TypeError, OverflowError, RecursionError) as e:
-        raise _FieldError(field, f"not a regular array: {' '.join(str(e).split())[:120]}") from None
+        raise _FieldError(field, f"not a regular array: {one_line(e, 120)}") from None
     if arr.dtype.kind not in "fiu":
         raise _FieldError(field, f"expected numbers, got dtype {arr.dtype}")
     if arr.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, arr.shape)):

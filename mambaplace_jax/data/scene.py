@@ -1,6 +1,6 @@
 """The KITTI360Pose scene model: objects, cells, poses and hints, with the dataset's constants.
 
-Semantics follow the released KITTI360Pose pickles (reference A.2-A.5):
+Semantics follow the released KITTI360Pose pickles (docs/reference.md, A.2-A.5):
 - object ``xyz`` is cell-normalized: ``(xyz_world - bbox_w[:3]) / cell_size``, so roughly [0, 1]^3
   (things kept whole may stick out); ``rgb`` is in [0, 1].
 - a ``Pose`` belongs to its best cell (``cell_id``); ``pose`` is normalized in that cell, ``pose_w``
@@ -15,7 +15,7 @@ from typing import Optional
 
 import numpy as np
 
-# Class names in index order (reference A.5, CLASS_TO_INDEX); "pad" is the padding object.
+# Class names in index order (docs/reference.md, A.5, CLASS_TO_INDEX); "pad" is the padding object.
 CLASSES: tuple[str, ...] = (
     "building", "pole", "traffic light", "traffic sign", "garage", "stop", "smallpole", "lamp",
     "trash bin", "vending machine", "box", "road", "sidewalk", "parking", "wall", "fence",
@@ -23,13 +23,13 @@ CLASSES: tuple[str, ...] = (
 )
 CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
 PAD_CLASS = CLASS_INDEX["pad"]
-# The model's known-class list is alphabetical (reference A.5): the PointNet class head uses it.
+# The model's known-class list is alphabetical (docs/reference.md, A.5): the PointNet class head uses it.
 KNOWN_CLASSES: tuple[str, ...] = tuple(sorted(CLASSES))
 STUFF_CLASSES: frozenset[str] = frozenset({
     "sidewalk", "road", "parking", "wall", "fence", "guard rail", "bridge", "tunnel", "vegetation",
     "terrain",
 })
-# KITTI-360 semantic label ids of the classes (reference A.5, CLASS_TO_LABEL).
+# KITTI-360 semantic label ids of the classes (docs/reference.md, A.5, CLASS_TO_LABEL).
 KITTI360_LABEL: dict[str, int] = {
     "building": 11, "pole": 17, "traffic light": 19, "traffic sign": 20, "garage": 34, "stop": 36,
     "smallpole": 37, "lamp": 38, "trash bin": 39, "vending machine": 40, "box": 41, "road": 7,
@@ -37,7 +37,7 @@ KITTI360_LABEL: dict[str, int] = {
     "tunnel": 16, "vegetation": 21, "terrain": 22,
 }
 
-# The 8 colour anchors (reference A.4), in 0..255; "gray" appears twice (index 1 and 4).
+# The 8 colour anchors (docs/reference.md, A.4), in 0..255; "gray" appears twice (index 1 and 4).
 COLOR_NAMES: tuple[str, ...] = (
     "dark-green", "gray", "gray-green", "bright-gray", "gray", "black", "green", "beige",
 )
@@ -55,7 +55,7 @@ COLORS_RGB: np.ndarray = np.array([
 COLOR_WORDS: tuple[str, ...] = tuple(dict.fromkeys(COLOR_NAMES))
 
 DIRECTIONS: tuple[str, ...] = ("on-top", "north", "east", "south", "west")
-# Neighbour directions of the ``direction/<scene>.json`` tables (reference A.1).
+# Neighbour directions of the ``direction/<scene>.json`` tables (docs/reference.md, A.1).
 NEIGHBOR_DIRECTIONS: tuple[str, ...] = (
     "east", "west", "north", "south", "northeast", "northwest", "southeast", "southwest",
 )
@@ -182,7 +182,7 @@ class Hint:
 
 
 def hint_sentence(direction: str, color: str, label: str) -> str:
-    """The loaders' exact sentence rule (reference A.4)."""
+    """The loaders' exact sentence rule (docs/reference.md, A.4)."""
     return f"The pose is {direction} of a {color} {label}."
 
 

@@ -6,9 +6,9 @@ in-memory metadata arrays. Indices are global within the split: object ``o`` bel
 order, pose ``q`` has best cell ``pose_cell[q]``. Points stay in the per-scene memory-mapped
 arrays: object ``o``'s points are ``scene_xyz[obj_scene[o]][obj_point_start[o]:][:obj_num_points[o]]``.
 
-Object features follow reference B.1: centre = mean xyz of the FULL point set, colour = mean rgb of
-the full point set, num = raw point count; colour labels follow reference B.6 (see
-``obj_color_label``).
+Object features follow docs/reference.md, B.1: centre = mean xyz of the FULL point set, colour =
+mean rgb of the full point set, num = raw point count; colour labels follow docs/reference.md, A.4
+(see ``obj_color_label``).
 """
 
 from __future__ import annotations

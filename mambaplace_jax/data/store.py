@@ -34,7 +34,7 @@ from typing import Any, Iterable, Optional
 import numpy as np
 
 from mambaplace_jax.data import scene as sm
-from mambaplace_jax.errors import UserError
+from mambaplace_jax.errors import DataError, OutputError, UserError, one_line  # noqa: F401 (re-exported)
 
 FORMAT_NAME = "mambaplace-dataset"
 FORMAT_VERSION = 1
@@ -76,18 +76,6 @@ SCENE_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "hint_best_offset_center": ("float64", (sm.NUM_HINTS, 2)),  # NaN when unmatched
     "hint_best_offset_closest": ("float64", (sm.NUM_HINTS, 2)),
 }
-
-
-class DataError(UserError, ValueError):
-    """Bad input data; the message names the file, the record and the field."""
-
-    def __init__(self, file: str, record: str, field: str, message: str):
-        self.file, self.record, self.field, self.message = str(file), record, field, message
-        ValueError.__init__(self, f"{file}: {record}: field {field!r}: {message}")
-
-
-class OutputError(UserError, FileExistsError):
-    """``--out`` names something that must not be replaced (a file, a link, a folder not ours)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,7 +188,7 @@ def find_problems(a: dict[str, np.ndarray]) -> list[Problem]:
     """Every invalid cell / pose of a scene's arrays (structure must already be consistent)."""
     problems: list[Problem] = []
     cell_ids = a["cell_id"]
-    n_cells, n_poses = len(cell_ids), len(a["pose"])
+    n_cells = len(cell_ids)
     n_obj = len(a["obj_label"])
     pstart, cstart = a["obj_point_start"], a["cell_obj_start"]
     n_points = np.diff(pstart)
@@ -540,7 +528,7 @@ def read_json_file(path: Path, limit: int, record: str) -> Any:
         raise DataError(str(path), record, "json", f"cannot read: {e.strerror or e}") from None
     except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, huge ints
         raise DataError(str(path), record, "json",
-                        f"corrupt JSON: {' '.join(str(e).split())[:200]}") from None
+                        f"corrupt JSON: {one_line(e, 200)}") from None
 
 
 # ----------------------------------------------------------------------------- write
@@ -784,7 +772,7 @@ def load_scene_arrays(root: Path, name: str, entry: dict, *, verify: bool = True
             raise
         except Exception as e:  # noqa: BLE001 - np.load of a damaged header fails many ways
             raise DataError(str(path), f"scene {name}", field,
-                            f"unreadable array: {' '.join(str(e).split())[:200]}") from None
+                            f"unreadable array: {one_line(e, 200)}") from None
     return arrays
 
 

@@ -17,7 +17,6 @@ Same preset and seed give byte-identical datasets.
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
 from pathlib import Path

@@ -1,6 +1,6 @@
 """Hint text: the word tokenizer of the learned-embedding text backbone and the hint sentence table.
 
-A hint sentence is fully determined by (direction, colour word, label) (reference A.4), so every
+A hint sentence is fully determined by (direction, colour word, label) (docs/reference.md, A.4), so every
 sentence any augmentation can produce is one of ``len(DIRECTIONS) * len(COLOR_WORDS) *
 len(CLASSES)`` = 5 * 7 * 22 = 770 sentences. Batches carry ``sentence_id``s into
 ``all_hint_sentences()``; a frozen-T5 feature cache is computed once for that table, and the word

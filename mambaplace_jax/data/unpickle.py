@@ -62,7 +62,7 @@ import numpy as np
 from numpy._core import multiarray as _np_multiarray
 from numpy._core import numeric as _np_numeric
 
-from mambaplace_jax.data.store import DataError
+from mambaplace_jax.errors import DataError, one_line
 
 CLASS_MODULES: tuple[str, ...] = ("datapreparation.kitti360.imports",
                                   "datapreparation.kitti360pose.imports")
@@ -692,7 +692,7 @@ def _load(f, name: str, size: Optional[int]):
                         f"available; {budget.used} bytes were charged so far)") from None
     except Exception as e:  # any failure of a restricted load means a bad file, never a bug here
         kind = "truncated" if isinstance(e, EOFError) or "truncated" in str(e) else "corrupt"
-        detail = " ".join(str(e).split())[:200]
+        detail = one_line(e, 200)
         raise DataError(name, "pickle", "stream",
                         f"cannot read the pickle ({kind} or not a pickle): "
                         f"{type(e).__name__}: {detail}") from None

@@ -10,8 +10,8 @@ import numpy as np
 from mambaplace_jax.data import batching, text
 from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.eval import metrics
-from mambaplace_jax.train import steps
-from mambaplace_jax.train.sharding import data_mesh, shard_batch
+from mambaplace_jax.models import merge
+from mambaplace_jax.parallel import data_mesh, shard_batch
 
 
 class Encoder:
@@ -25,7 +25,7 @@ class Encoder:
 
         def method(name):
             def run(params, rest, batch):
-                model = steps.merge(graphdef, params, rest)
+                model = merge(graphdef, params, rest)
                 fn = getattr(model, name) if name else model
                 return fn(batch, train=False, rng=None)
             return jax.jit(run)
@@ -100,7 +100,7 @@ def scene_recall(enc: Encoder, data: SplitData, config, tokenizer, poses: np.nda
 
 def evaluate_retrieval(enc: Encoder, data: SplitData, config, tokenizer, *,
                        features: Optional[Callable] = None) -> dict:
-    """Retrieval recall@k by exact best-cell hit (reference D), plus what later stages reuse."""
+    """Retrieval recall@k by exact best-cell hit (docs/reference.md, D), plus what later stages reuse."""
     cell_emb, text_emb = embed_split(enc, data, config, tokenizer, features=features,
                                      seed=config.seed)
     top = metrics.top_k_cells(text_emb, cell_emb, max(config.eval.top_k))

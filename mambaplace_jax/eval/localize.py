@@ -33,14 +33,16 @@ import re
 import sys
 import numpy as np
 
-from mambaplace_jax.errors import UserError
+from mambaplace_jax import config_keys
 from mambaplace_jax.data import batching, text
 from mambaplace_jax.data import scene as sm
 from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.eval import embed, guards, metrics, plots
 from mambaplace_jax.eval.pipeline import cells_to_world
 from mambaplace_jax.eval.workdir import StageModel, load_workdir
-from mambaplace_jax.train.sharding import data_mesh
+from mambaplace_jax.errors import UserError
+from mambaplace_jax.parallel import data_mesh
+from mambaplace_jax.workdir import t5_cache
 
 _SENTENCE_END = re.compile(r"(?<=[.!?;])\s+|\s*\n\s*")
 MAX_QUERY_BYTES = 1 << 20  # a description is a few sentences; the models read 6 of them
@@ -82,14 +84,10 @@ def hint_fields(config, tokenizer: text.WordTokenizer, hints: list[str], rows: i
     out = {"hint_ids": np.repeat(ids[None], rows, 0), "hint_mask": np.repeat(mask[None], rows, 0)}
     t = config.model.text
     if t.backbone == "t5":
-        from mambaplace_jax.text.feature_cache import T5FeatureCache
-        from mambaplace_jax.train import loop
-
         if not t.t5_dir:
             raise UserError("this work dir uses the t5 text backbone but its config has no "
-                            "model.text.t5_dir")
-        cache = T5FeatureCache(loop.default_cache_dir(config) / "t5-features", t.t5_dir,
-                               t.t5_max_len)
+                            f"{config_keys.T5_DIR}")
+        cache = t5_cache(config)
         feats, fmask = cache.features(hints)
         out["hint_t5"] = np.repeat(feats[None].astype(np.float32), rows, 0)
         out["hint_t5_mask"] = np.repeat(fmask[None].astype(bool), rows, 0)

@@ -1,4 +1,4 @@
-"""Evaluation metrics exactly as the reference pipeline (reference D)."""
+"""Evaluation metrics exactly as the reference pipeline (docs/reference.md, D)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The reference evaluation pipeline (reference D) over one split of a trained work dir.
+"""The reference evaluation pipeline (docs/reference.md, D) over one split of a trained work dir.
 
 1. Database = every cell of the split (test: its 3 scenes pooled), queries = every pose; cells
    and queries are embedded by the coarse model, scores are dot products of the L2-normalized
@@ -6,7 +6,7 @@
    has fewer cells).
 2. Retrieval recall@k (k in eval.retrieval_k): the query's best cell is among the first k.
 3. With a fine checkpoint: the fine model regresses the position in each of a query's K
-   retrieved cells (objects in stored order, the first ``max_objects_fine``; reference B.6 top-k
+   retrieved cells (objects in stored order, the first ``max_objects_fine``; docs/reference.md, B.6 top-k
    evaluation); world position = ``bbox_w[:2] + pred * cell_size``; distance to ``pose_w[:2]``,
    infinite for a cell of another scene; localization recall@(k, eps) = some of the first k is
    within eps metres (k in eval.localization_k, eps in eval.thresholds_m).
@@ -19,7 +19,7 @@
 Batching of the fine stage: the (query, cell) pairs are flattened query-major and cut into
 fixed-shape batches of ``eval.batch_size`` pairs, except for a fine model that mixes the batch
 axis (``mambaplace_release`` with ``reference_quirks``, whose Mamba scans across the batch as
-the release does; reference B.5): then each batch is exactly one query's K candidates in
+the release does; docs/reference.md, B.5): then each batch is exactly one query's K candidates in
 retrieval order, as the reference ``run_fine`` feeds them.
 """
 
@@ -35,8 +35,9 @@ from mambaplace_jax.data import batching, text
 from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.eval import embed, metrics
 from mambaplace_jax.eval.guards import check_finite
-from mambaplace_jax.eval.workdir import StageModel, TrainedWorkdir, hint_features
-from mambaplace_jax.train.sharding import data_mesh
+from mambaplace_jax.eval.workdir import StageModel, TrainedWorkdir
+from mambaplace_jax.workdir import hint_features
+from mambaplace_jax.parallel import data_mesh
 
 
 @dataclasses.dataclass
@@ -82,12 +83,12 @@ class EvalResult:
 
 
 def mixes_batch_axis(config) -> bool:
-    """True for the fine model whose output depends on the other rows of its batch (B.5)."""
+    """True for the fine model whose output depends on other rows of its batch (docs/reference.md, B.5)."""
     return bool(config.model.reference_quirks) and config.model.family == "mambaplace_release"
 
 
 def cells_to_world(data: SplitData, cells: np.ndarray, pred: np.ndarray) -> np.ndarray:
-    """World x/y (..., 2) of cell-normalized predictions (..., 2) in cells (...): reference D."""
+    """World x/y (..., 2) of cell-normalized predictions (..., 2) in cells (...): docs/reference.md, D."""
     bbox = data.cell_bbox_w[cells]
     return bbox[..., :2] + np.asarray(pred, np.float64) * data.cell_size[cells][..., None]
 

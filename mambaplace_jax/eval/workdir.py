@@ -1,8 +1,8 @@
-"""Load a trained work dir (``train.loop`` layout) for evaluation and localization.
+"""Load a trained work dir (``mambaplace_jax.workdir`` layout) for evaluation and localization.
 
 For each stage present (coarse required, fine optional) the BEST checkpoint (by the stage's
-``loop.BEST_METRIC``) is restored into a freshly built model of the config stored in that
-checkpoint's meta, so a work dir whose ``config.json`` was overwritten by a later stage still
+``workdir.BEST_METRIC``) is restored, parameters only (no optimizer is built), into the
+abstract model of the config stored in that checkpoint's meta, so a work dir whose ``config.json`` was overwritten by a later stage still
 rebuilds each model exactly as it was trained. Every failure a user can fix is a
 ``errors.UserError`` with one line saying what to do.
 """
@@ -15,15 +15,13 @@ import sys
 from pathlib import Path
 from typing import Any, Optional
 
-import jax.numpy as jnp
 import ml_collections
 
-from mambaplace_jax.errors import UserError
+from mambaplace_jax import workdir as wd
 from mambaplace_jax.data import text
+from mambaplace_jax.errors import UserError, one_line
 from mambaplace_jax.eval import embed, guards
-from mambaplace_jax.train import loop, steps
-from mambaplace_jax.train.checkpointing import CheckpointError, Checkpointer
-from mambaplace_jax.train.sharding import replicate
+from mambaplace_jax.parallel import replicate
 
 
 @dataclasses.dataclass
@@ -67,58 +65,42 @@ def _train_hint(stage: str, workdir: Path) -> str:
     return f"train it with python train.py --stage {stage} --workdir {workdir}"
 
 
-def _has_steps(ckdir: Path) -> bool:
-    # Orbax steps are numeric directories; a bare (or temporary-only) folder holds none.
-    return ckdir.is_dir() and any(p.is_dir() and p.name.isdigit() for p in ckdir.iterdir())
-
-
 def load_stage(workdir: Path, stage: str, family: str, vocab_size: int) -> Optional[StageModel]:
     """Restore the best checkpoint of ``stage``; None when the stage has no checkpoint."""
-    ckdir = workdir / "checkpoints" / stage
-    if not _has_steps(ckdir):
+    if not wd.has_checkpoints(workdir, stage):
         return None
-    metric, mode = loop.BEST_METRIC[stage]
-    ck = Checkpointer(str(ckdir), best_metric=metric, best_mode=mode)
+    ck = wd.checkpointer(workdir, stage)
+    ckdir = ck.directory
 
     def restore(step):
         meta = ck.restore_meta(step)
         ck_family = meta.get("family")
         if ck_family != family:
             raise UserError(f"{ckdir} holds a {ck_family!r} {stage} checkpoint but "
-                            f"{workdir / 'config.json'} says {family!r}; evaluate each model "
+                            f"{workdir / wd.CONFIG_FILE} says {family!r}; evaluate each model "
                             f"family from its own --workdir")
         if "config" not in meta:
             raise UserError(f"{ckdir} step {step}: the checkpoint meta has no config; "
                             f"{_train_hint(stage, workdir)} again")
         config = ml_collections.ConfigDict(meta["config"])
         try:
-            model = loop.build_stage_model(config, stage, vocab_size)
+            graphdef, abstract = wd.abstract_model(config, stage, vocab_size)
         except (ValueError, KeyError, TypeError) as e:
             raise UserError(f"{ckdir} step {step}: its config does not build a {family!r} "
-                            f"{stage} model ({_one_line(e)})") from None
-        graphdef, params, rest = steps.split_model(model)
-        del model
-        tx = loop.make_tx(getattr(config.train, stage), params)
-        abstract = steps.TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
-                                    opt_state=tx.init(params))
-        try:
-            state, _ = ck.restore(step, abstract)
-        except CheckpointError:
-            raise
-        except Exception as e:  # noqa: BLE001 - Orbax raises several types for a misfit tree
-            raise UserError(f"the {stage} checkpoint {ckdir} step {step} does not fit the "
-                            f"{family!r} {stage} model of its config ({_one_line(e)}); "
-                            f"{_train_hint(stage, workdir)} into a fresh --workdir") from None
-        return step, meta, config, graphdef, state
+                            f"{stage} model ({one_line(e, 160)})") from None
+        model, _, _ = wd.restore(ck, step, abstract, what=f"the {family!r} {stage} model of its "
+                                 "config", hint=f"{_train_hint(stage, workdir)} into a fresh "
+                                 "--workdir")
+        return step, meta, config, graphdef, model
 
     try:
         # The best step; if it is damaged, the newest good one (said on stderr).
-        step, meta, config, graphdef, state = ck.restore_first_good(
+        step, meta, config, graphdef, model = ck.restore_first_good(
             ck.candidates("best"), restore, log=lambda m: print(m, file=sys.stderr, flush=True))
     finally:
         ck.close()
     return StageModel(stage=stage, step=int(step), config=config, meta=meta, graphdef=graphdef,
-                      params=state.params, rest=state.rest)
+                      params=model["params"], rest=model["rest"])
 
 
 def load_workdir(workdir: str | Path, *, need_coarse: bool = True) -> TrainedWorkdir:
@@ -132,7 +114,7 @@ def load_workdir(workdir: str | Path, *, need_coarse: bool = True) -> TrainedWor
     guards.check_workdir(path)  # a file as the work dir, JSON of the wrong shape
     if not path.is_dir():
         raise UserError(f"work dir {path} does not exist; {_train_hint('coarse', path)}")
-    cfg_file, tok_file = path / "config.json", path / "tokenizer.json"
+    cfg_file, tok_file = path / wd.CONFIG_FILE, path / wd.TOKENIZER_FILE
     if not cfg_file.is_file() or not tok_file.is_file():
         missing = cfg_file.name if not cfg_file.is_file() else tok_file.name
         raise UserError(f"{path} is not a trained work dir (no {missing}); "
@@ -141,7 +123,7 @@ def load_workdir(workdir: str | Path, *, need_coarse: bool = True) -> TrainedWor
         family = json.loads(cfg_file.read_text())["model"]["family"]
         tokenizer = text.WordTokenizer.from_json(tok_file.read_text())
     except (ValueError, KeyError, TypeError) as e:
-        raise UserError(f"{path}: corrupt config.json or tokenizer.json ({_one_line(e)}); "
+        raise UserError(f"{path}: corrupt config.json or tokenizer.json ({one_line(e, 160)}); "
                         f"{_train_hint('coarse', path)} into a fresh --workdir") from None
     coarse = load_stage(path, "coarse", family, tokenizer.vocab_size)
     if coarse is None and need_coarse:
@@ -150,21 +132,9 @@ def load_workdir(workdir: str | Path, *, need_coarse: bool = True) -> TrainedWor
     return TrainedWorkdir(path=path, family=family, tokenizer=tokenizer, coarse=coarse, fine=fine)
 
 
-def hint_features(config) -> Optional[loop.HintFeatures]:
-    """The frozen-T5 batch transform of a stage config (None with the embedding backbone)."""
-    if config.model.text.backbone != "t5":
-        return None
-    return loop.HintFeatures(config, loop.default_cache_dir(config))
-
-
 def data_dir(config, override: Optional[str], *, log=print) -> Path:
     """``--data`` if given, else the training data of the config (as ``train.py`` resolved it)."""
     if override:
         config = ml_collections.ConfigDict(config.to_dict())
         config.data.dir = str(override)
-    return loop.resolve_data_dir(config, log=log)
-
-
-def _one_line(e: BaseException, limit: int = 160) -> str:
-    msg = " ".join(str(e).split()) or type(e).__name__
-    return msg if len(msg) <= limit else msg[:limit - 3] + "..."
+    return wd.resolve_data_dir(config, log=log)

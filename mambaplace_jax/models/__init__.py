@@ -45,9 +45,21 @@ def build_model(model_config, stage: str, *, rngs: nnx.Rngs, vocab_size: int | N
     raise ValueError(f"unknown stage {stage!r}; choose one of {STAGES}")
 
 
+def split_model(model: nnx.Module):
+    """``graphdef, params, rest``: the static graph, the ``nnx.Param``s and every other variable
+    (BatchNorm statistics). Done once per run; steps and evaluation merge them back."""
+    return nnx.split(model, nnx.Param, ...)
+
+
+def merge(graphdef, params, rest) -> nnx.Module:
+    # copy=True: the merged module's variables belong to the current trace, so BatchNorm can
+    # update its statistics inside jax.grad under jax.jit.
+    return nnx.merge(graphdef, params, rest, copy=True)
+
+
 __all__ = [
     "STAGES", "TORCH_IGNORE", "TORCH_RENAMES", "CellConfig", "CellEncoder", "CoarseModel",
     "FineConfig", "FineModel", "LanguageEncoder", "Mamba2Config", "MambaBlock", "MambaConfig",
     "ModelConfig", "ObjectEncoder", "OffsetMLP", "TextConfig", "build_model", "conversion_kwargs",
-    "l2_normalize",
+    "l2_normalize", "merge", "split_model",
 ]

@@ -1,4 +1,4 @@
-"""Cell encoders: mix the object vectors of a cell, max-pool, L2-normalize (reference B.4).
+"""Cell encoders: mix the object vectors of a cell, max-pool, L2-normalize (docs/reference.md, B.4).
 
 Input: the first ``cell.slots`` (28) object vectors of each cell, each L2-normalized.
 

@@ -23,7 +23,7 @@ def object_rows(batch: dict, *, mask_objects: bool = True) -> jax.Array:
 
 
 class CoarseModel(nnx.Module):
-    """Reference ``CellRetrievalNetwork`` (B.4) for every family.
+    """Reference ``CellRetrievalNetwork`` (docs/reference.md, B.4) for every family.
 
     Submodules: ``object_encoder`` (B.1), ``language_encoder`` (B.2 with the family's text mixer),
     ``cell_encoder`` (the family's object mixer). Torch checkpoints map onto these paths through

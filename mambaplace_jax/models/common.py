@@ -27,7 +27,7 @@ def split_rng(rng: jax.Array | None, n: int) -> list:
 class MambaBlock(nnx.Module):
     """``mixer(norm(x))`` with an optional residual (``x + mixer(norm(x))``).
 
-    The released MambaPlace ``Block`` (reference B.3 ii) returns ``mixer(LayerNorm(x))`` and the
+    The released MambaPlace ``Block`` (docs/reference.md, B.3 ii) returns ``mixer(LayerNorm(x))`` and the
     caller decides about the residual; this module does the same with `residual`.
     """
 

@@ -12,6 +12,8 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
+from mambaplace_jax import config_keys
+
 FAMILIES = ("mambaplace", "mambaplace_release", "text2loc")
 BACKBONES = ("embedding", "t5")
 OBJECT_FEATURES = ("class", "color", "position", "num")  # the reference's concatenation order
@@ -161,7 +163,7 @@ class ModelConfig:
         if d_model is not None and d_model != self.text.word_dim:
             raise ValueError(
                 f"text.word_dim={self.text.word_dim} but the T5 encoder has d_model={d_model}; "
-                f"set --config.model.text.word_dim={d_model}")
+                f"set {config_keys.flag(config_keys.WORD_DIM, d_model)}")
 
 
 def _to_dict(x: Any) -> dict:

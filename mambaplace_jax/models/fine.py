@@ -7,7 +7,7 @@ position in cell-normalized coordinates (unconstrained). Each cross-attention la
 
 Fusion per family (``ModelConfig.fine_fusion``):
 
-* ``ccat`` (text2loc, reference B.5): for i < decoder_layers:
+* ``ccat`` (text2loc, docs/reference.md, B.5): for i < decoder_layers:
   o <- cross_objects[i](tgt=o, memory=h); h <- cross_hints[i](tgt=h, memory=o); max over the
   hints; ``mlp_offsets`` = Linear(Df, Df/2) -> ReLU -> Linear(Df/2, 2).
 * ``ccam_release`` (mambaplace_release, MP first commit ``f3c6799``): the ccat cascade, plus after
@@ -61,7 +61,7 @@ class OffsetMLP(nnx.Module):
 
 
 class FineModel(nnx.Module):
-    """Reference ``CrossMatch`` (B.5) and the paper's CCAM; see the module docstring.
+    """Reference ``CrossMatch`` (docs/reference.md, B.5) and the paper's CCAM; see the module docstring.
 
     Attribute names are the torch names: ``object_encoder``, ``language_encoder``,
     ``cross_objects``, ``cross_hints``, ``layers`` (release Mamba block), ``mlp_offsets``; ours:

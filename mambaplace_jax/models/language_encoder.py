@@ -1,4 +1,4 @@
-"""Language encoder (reference B.2) and the coarse text mixers of the three families.
+"""Language encoder (docs/reference.md, B.2) and the coarse text mixers of the three families.
 
 Shared part (``hint_tokens``), per hint sentence::
 

@@ -1,4 +1,4 @@
-"""Object (instance) encoder, reference B.1 (``models/object_encoder.py``, identical in T2L and MP).
+"""Object (instance) encoder, docs/reference.md, B.1 (``models/object_encoder.py``, same in T2L and MP).
 
 Per object up to four D-dim vectors, each L2-normalized, concatenated in the reference order
 class | color | position | num (only the configured ``object_features``), then merged::

@@ -1,6 +1,6 @@
 """How PyTorch checkpoints of the originals map onto our models (for ``mambaplace.convert``).
 
-Our NNX paths already carry the torch names (reference E.1 / E.2), so per family and stage only a
+Our NNX paths already carry the torch names (docs/reference.md, E.1 / E.2), so per family and stage only a
 few source keys move (``TORCH_RENAMES``: ordered regex substitutions on the torch keys) and a few
 are known but unused (``TORCH_IGNORE``: full-match regexes on the original keys). Use
 ``conversion_kwargs(cfg, stage)`` with ``mambaplace_jax.convert.load_torch_state``::
@@ -37,7 +37,7 @@ TORCH_RENAMES: dict[str, dict[str, tuple[tuple[str, str], ...]]] = {
         "coarse": ((r"^layers\.", "cell_encoder.layers."),),
         "fine": (),
     },
-    # No released checkpoints (reference E.3); our own export uses our paths unchanged.
+    # No released checkpoints (docs/reference.md, E.3); our own export uses our paths unchanged.
     "mambaplace": {"pointnet": (), "coarse": (), "fine": ()},
 }
 
@@ -45,7 +45,7 @@ TORCH_IGNORE: dict[str, dict[str, tuple[str, ...]]] = {
     "text2loc": {"pointnet": (), "coarse": _COMMON_IGNORE, "fine": _COMMON_IGNORE},
     "mambaplace_release": {
         "pointnet": (),
-        # Constructed but never called in the release (reference B.4 / E.2).
+        # Constructed but never called in the release (docs/reference.md, B.4 / E.2).
         "coarse": _COMMON_IGNORE + (
             r"mamba_layer\..*", r"row_col_rpa\..*", r"layer_norm[12]\..*", r"obj_inter_module\..*",
             r"language_encoder\.mamba_layer_intra\..*",

@@ -1,8 +1,8 @@
 """Mamba-1 and Mamba-2 mixers (no norm / residual wrappers; the models add those).
 
 Parameter names and shapes mirror ``mamba_ssm`` / mambapy (Mamba-1) and ``mamba_ssm`` / HF
-``Mamba2Mixer`` (Mamba-2), so a PyTorch state dict converts by a table: see ``TORCH_LAYOUT`` on
-each class and :func:`load_torch_state_dict`. Torch -> NNX rules:
+``Mamba2Mixer`` (Mamba-2), so a PyTorch state dict converts by the generic rules of
+``nn.torch_state`` (``load_torch_state``), with no table of its own. Torch -> NNX:
 
 * ``nn.Linear.weight`` (out, in) -> ``<name>.kernel`` (in, out): transpose.
 * depthwise ``nn.Conv1d.weight`` (C, 1, K) -> ``conv1d.kernel`` (K, 1, C) of an
@@ -20,12 +20,10 @@ log(1..N) (Mamba-1) or log U(1, 16) (Mamba-2), ``D`` ones.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
-from typing import Any
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 
 from mambaplace_jax.nn.ssm import (
@@ -36,72 +34,6 @@ from mambaplace_jax.nn.ssm import (
 )
 
 Array = jax.Array
-
-
-# ----------------------------------------------------------------------------- torch layout
-
-
-def _linear_from_torch(w: np.ndarray) -> np.ndarray:
-    return np.asarray(w).T  # (out, in) -> (in, out)
-
-
-def _conv_from_torch(w: np.ndarray) -> np.ndarray:
-    return np.transpose(np.asarray(w), (2, 1, 0))  # (C, 1, K) -> (K, 1, C)
-
-
-def _copy_from_torch(w: np.ndarray) -> np.ndarray:
-    return np.asarray(w)
-
-
-# torch name -> (NNX attribute path, transform of the torch array). Shared by Mamba and Mamba2.
-_COMMON_LAYOUT: dict[str, tuple[tuple[str, ...], Callable[[np.ndarray], np.ndarray]]] = {
-    "in_proj.weight": (("in_proj", "kernel"), _linear_from_torch),
-    "conv1d.weight": (("conv1d", "kernel"), _conv_from_torch),
-    "conv1d.bias": (("conv1d", "bias"), _copy_from_torch),
-    "A_log": (("A_log",), _copy_from_torch),
-    "D": (("D",), _copy_from_torch),
-    "out_proj.weight": (("out_proj", "kernel"), _linear_from_torch),
-}
-
-MAMBA_TORCH_LAYOUT = {
-    **_COMMON_LAYOUT,
-    "x_proj.weight": (("x_proj", "kernel"), _linear_from_torch),
-    "dt_proj.weight": (("dt_proj", "kernel"), _linear_from_torch),
-    "dt_proj.bias": (("dt_proj", "bias"), _copy_from_torch),
-}
-
-MAMBA2_TORCH_LAYOUT = {
-    **_COMMON_LAYOUT,
-    "dt_bias": (("dt_bias",), _copy_from_torch),
-    "norm.weight": (("norm", "weight"), _copy_from_torch),
-}
-
-
-def load_torch_state_dict(
-    module: nnx.Module, state_dict: Mapping[str, Any], layout: Mapping[str, tuple] | None = None
-) -> None:
-    """Copy a mixer's torch state dict (numpy arrays) into ``module`` in place, strictly.
-
-    Every layout key must be present, no extra key may be, and every shape must match. Arrays
-    keep their dtype (a float64 state dict gives float64 parameters).
-
-    Args:
-      module: a :class:`Mamba` or :class:`Mamba2`.
-      state_dict: torch names (e.g. ``"in_proj.weight"``) -> numpy arrays, no prefix.
-      layout: defaults to ``type(module).TORCH_LAYOUT``.
-    """
-    layout = type(module).TORCH_LAYOUT if layout is None else layout
-    missing, extra = set(layout) - set(state_dict), set(state_dict) - set(layout)
-    if missing or extra:
-        raise KeyError(f"state dict mismatch: missing {sorted(missing)}, unexpected {sorted(extra)}")
-    for name, (path, transform) in layout.items():
-        target = module
-        for attr in path:
-            target = getattr(target, attr)
-        value = transform(state_dict[name])
-        if value.shape != target.shape:
-            raise ValueError(f"{name}: shape {value.shape} does not fit {path} {target.shape}")
-        target.set_value(jnp.asarray(value))
 
 
 # ----------------------------------------------------------------------------- init helpers
@@ -173,13 +105,12 @@ class Mamba(nnx.Module):
     C)``; ``delta = softplus(dt_proj(dt_low))``; ``y = selective_scan(x, delta, -exp(A_log), B, C,
     D)``; ``out = out_proj(y * SiLU(z))``.
 
-    Parameters (torch name -> NNX path, shape): see ``TORCH_LAYOUT``; with ED = expand * d_model,
-    R = dt_rank, N = d_state, K = d_conv: ``in_proj.kernel`` (d_model, 2 ED), ``conv1d.kernel``
+    Parameters (NNX path, shape; the torch name is the path, see the module docstring), with
+    ED = expand * d_model, R = dt_rank, N = d_state, K = d_conv: ``in_proj.kernel`` (d_model, 2 ED), ``conv1d.kernel``
     (K, 1, ED), ``conv1d.bias`` (ED,), ``x_proj.kernel`` (ED, R + 2N), ``dt_proj.kernel`` (R, ED),
     ``dt_proj.bias`` (ED,), ``A_log`` (ED, N), ``D`` (ED,), ``out_proj.kernel`` (ED, d_model).
     """
 
-    TORCH_LAYOUT = MAMBA_TORCH_LAYOUT
 
     def __init__(
         self,
@@ -322,7 +253,6 @@ class Mamba2(nnx.Module):
     ``out_proj.kernel`` (ED, d_model). Defaults are the released MambaPlace ones.
     """
 
-    TORCH_LAYOUT = MAMBA2_TORCH_LAYOUT
 
     def __init__(
         self,

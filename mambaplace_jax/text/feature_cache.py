@@ -323,3 +323,21 @@ class T5FeatureCache:
 
 class _Retry(Exception):
     """Internal: a shard was quarantined while gathering; recompute and gather again."""
+
+
+class HintFeatures:
+    """Adds frozen T5 features ``hint_t5`` / ``hint_t5_mask`` to batches (backbone ``t5``).
+
+    Every sentence of ``sentences`` (all those any augmentation can produce, 770 for the hint
+    grammar) is encoded once through ``cache``, then looked up by a batch's
+    ``hint_sentence_ids`` (indices into ``sentences``).
+    """
+
+    def __init__(self, cache: T5FeatureCache, sentences: Sequence[str]):
+        self.features, mask = cache.encode_all(sentences)
+        self.mask = mask.astype(bool)
+
+    def __call__(self, batch: dict) -> dict:
+        ids = batch["hint_sentence_ids"]
+        return {**batch, "hint_t5": self.features[ids].astype(np.float32),
+                "hint_t5_mask": self.mask[ids]}

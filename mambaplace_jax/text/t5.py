@@ -33,11 +33,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from mambaplace_jax.convert.torch_state import (ConversionError, load_torch_state,
+from mambaplace_jax import config_keys
+from mambaplace_jax.nn.torch_state import (ConversionError, load_torch_state,
                                                 state_dict_from_file)
 
-# The config key the models read the checkpoint directory from.
-T5_DIR_CONFIG_KEY = "--config.text.t5_dir"
 SAFETENSORS_NAME = "model.safetensors"
 SAFETENSORS_INDEX_NAME = "model.safetensors.index.json"
 TORCH_WEIGHTS_NAME = "pytorch_model.bin"
@@ -61,7 +60,8 @@ def missing_checkpoint_message(directory: str | os.PathLike | None, problem: str
         "(tokenizer.json and/or spiece.model, tokenizer_config.json), e.g.\n"
         "  hf download google-t5/t5-large config.json model.safetensors tokenizer.json "
         "spiece.model tokenizer_config.json --local-dir /path/to/t5-large\n"
-        f"then point {T5_DIR_CONFIG_KEY}=/path/to/t5-large at that local directory "
+        f"then point {config_keys.flag(config_keys.T5_DIR, '/path/to/t5-large')} at that local "
+        "directory "
         "(or use the 'embedding' text backbone, which needs no weights)."
     )
 

@@ -1,24 +1,16 @@
 """``train_and_evaluate(config, workdir, stage)``: the whole training job of one stage.
 
-Work-dir layout (shared by the stages of one model)::
-
-    config.json                 the resolved config of the last stage started
-    tokenizer.json              the word vocabulary (built once from the training hints)
-    checkpoints/<stage>/        Orbax steps: latest N + the best by the validation metric
-    metrics.jsonl, tensorboard/ one row per logged step / evaluation, with "stage"
-    curves_<stage>.png          training curves, written at the end
+What it writes is the work-dir layout of ``mambaplace_jax.workdir``.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -28,92 +20,30 @@ import optax
 from flax import nnx
 from tqdm.auto import tqdm
 
+from mambaplace_jax import config_keys, workdir as wd
+from mambaplace_jax.checkpointing import Checkpointer, NonFiniteStateError
 from mambaplace_jax.data import batching, store, text
 from mambaplace_jax.data.split_view import SplitData
-from mambaplace_jax.errors import UserError, one_line
+from mambaplace_jax.errors import Preempted, TrainingError, UserError, one_line
 from mambaplace_jax.eval import embed
 from mambaplace_jax.eval import metrics as embed_metrics
-from mambaplace_jax.models import ModelConfig, build_model
+from mambaplace_jax.models import STAGES, split_model
+from mambaplace_jax.parallel import data_mesh, replicate, shard_batch
 from mambaplace_jax.train import steps
-from mambaplace_jax.train.checkpointing import CheckpointError, Checkpointer, NonFiniteStateError
 from mambaplace_jax.train.metrics_log import MetricsLog, plot_curves
-from mambaplace_jax.train.sharding import data_mesh, replicate, shard_batch
 from mambaplace_jax.train.workdir_lock import WorkdirLock
-
-STAGES = ("pointnet", "coarse", "fine")
-# What ranks checkpoints per stage, and in which direction.
-BEST_METRIC = {"pointnet": ("val_class_acc", "max"), "coarse": ("val_r5", "max"),
-               "fine": ("val_mean_error", "min")}
-
-
-class TrainingError(RuntimeError):
-    """The run cannot go on (e.g. a non-finite loss); the last good checkpoint is kept."""
 
 
 # ----------------------------------------------------------------------------- data
 
-def default_cache_dir(config) -> Path:
-    return Path(config.data.cache_dir or os.environ.get("MAMBAPLACE_CACHE")
-                or Path.home() / ".cache" / "mambaplace-jax")
-
-
-def resolve_data_dir(config, *, log=print) -> Path:
-    """``config.data.dir``, or the synthetic city of ``config.data.preset`` (generated once)."""
-    if config.data.dir:
-        path = Path(config.data.dir)
-        if not (path / store.MANIFEST).is_file():
-            raise UserError(f"--data {path} is not a dataset directory (no {store.MANIFEST}); "
-                            "create one with `mambaplace make-synthetic` or "
-                            "`mambaplace import-kitti360pose`")
-        return path
-    from mambaplace_jax.data import synthetic
-
-    path = default_cache_dir(config) / f"synthetic-{config.data.preset}-seed{config.data.synthetic_seed}"
-    if not (path / store.MANIFEST).is_file():
-        log(f"generating the synthetic {config.data.preset!r} city into {path} (once; cached)")
-        synthetic.generate_dataset(path, config.data.preset, config.data.synthetic_seed,
-                                   overwrite=True)
-    return path
-
-
 def load_tokenizer(workdir: Path, train_data: SplitData) -> text.WordTokenizer:
     """The work dir's vocabulary; built from the training hints the first time."""
-    path = workdir / "tokenizer.json"
+    path = workdir / wd.TOKENIZER_FILE
     if path.exists():
         return text.WordTokenizer.from_json(path.read_text())
     tok = text.WordTokenizer.build(train_data.sentences())
     path.write_text(tok.to_json())
     return tok
-
-
-def check_t5_dir(config) -> None:
-    if config.model.text.backbone == "t5" and not config.model.text.t5_dir:
-        raise UserError("the t5 text backbone needs model.text.t5_dir (train.py: "
-                        "--config.model.text.t5_dir=DIR; convert-text2loc: --t5-dir DIR), a "
-                        "local Hugging Face T5 directory (e.g. t5-large: config.json, "
-                        "model.safetensors, tokenizer files)")
-
-
-class HintFeatures:
-    """Adds frozen T5 features ``hint_t5`` / ``hint_t5_mask`` to batches (backbone ``t5``).
-
-    Every sentence any augmentation can produce is encoded once (770 of them) through the
-    on-disk feature cache, then looked up by ``hint_sentence_ids``.
-    """
-
-    def __init__(self, config, cache_root: Path):
-        from mambaplace_jax.text.feature_cache import T5FeatureCache
-
-        t = config.model.text
-        check_t5_dir(config)
-        cache = T5FeatureCache(cache_root / "t5-features", t.t5_dir, t.t5_max_len)
-        self.features, mask = cache.encode_all(text.all_hint_sentences())
-        self.mask = mask.astype(bool)
-
-    def __call__(self, batch: dict) -> dict:
-        ids = batch["hint_sentence_ids"]
-        return {**batch, "hint_t5": self.features[ids].astype(np.float32),
-                "hint_t5_mask": self.mask[ids]}
 
 
 def make_iterator(stage: str, data: SplitData, config, tokenizer, *, train: bool, batch_size: int,
@@ -145,11 +75,6 @@ def make_stage(stage: str, config) -> steps.Stage:
     return steps.Stage("fine", steps.make_fine_loss(config.train.fine.offset_weight))
 
 
-def build_stage_model(config, stage: str, vocab_size: int) -> nnx.Module:
-    cfg = ModelConfig.from_config(config.model, vocab_size=vocab_size)
-    return build_model(cfg, stage, rngs=nnx.Rngs(config.seed))
-
-
 def make_tx(stage_config, params) -> optax.GradientTransformation:
     """Adam with the learning rate as state, so the loop can set the epoch's rate."""
     return optax.inject_hyperparams(
@@ -176,26 +101,25 @@ def set_learning_rate(opt_state, lr: float):
 def load_pointnet_into(model: nnx.Module, pointnet_workdir: str, config, *, log=print) -> None:
     """Initialize ``model.object_encoder.pointnet`` from a ``--stage pointnet`` work dir."""
     if getattr(model.object_encoder, "pointnet", None) is None:
-        raise UserError("train.pointnet_checkpoint is set but this model has no PointNet++ "
-                        "(model.class_embed is on or 'class' is not an object feature); "
-                        "set --config.model.class_embed=false")
-    ckdir = Path(pointnet_workdir) / "checkpoints" / "pointnet"
-    ck = Checkpointer(str(ckdir), best_metric=BEST_METRIC["pointnet"][0],
-                      best_mode=BEST_METRIC["pointnet"][1])
-    if ck.best_step() is None:
-        raise UserError(f"train.pointnet_checkpoint={pointnet_workdir}: no PointNet checkpoint in "
-                        f"{ckdir}; run `python train.py --stage pointnet --workdir {pointnet_workdir}`")
-    pn_model = build_stage_model(config, "pointnet", 1)
-    g, p, r = steps.split_model(pn_model)
-    tx = make_tx(config.train.pointnet, p)
-    abstract = steps.TrainState(step=jnp.zeros((), jnp.int32), params=p, rest=r,
-                                opt_state=tx.init(p))
-    restored, meta = ck.restore_first_good(ck.candidates("best"),
-                                           lambda step: ck.restore(step, abstract), log=log)
-    nnx.update(model.object_encoder.pointnet, restored.params, restored.rest)
-    log(f"PointNet++ initialized from {ckdir} step {int(restored.step)} "
+        raise UserError(f"{config_keys.POINTNET_CHECKPOINT} is set but this model has no "
+                        "PointNet++ (model.class_embed is on or 'class' is not an object feature); "
+                        f"set {config_keys.flag(config_keys.CLASS_EMBED, 'false')}")
+    ck = wd.checkpointer(pointnet_workdir, "pointnet")
+    try:
+        if ck.best_step() is None:
+            raise UserError(f"{config_keys.POINTNET_CHECKPOINT}={pointnet_workdir}: no PointNet "
+                            f"checkpoint in {ck.directory}; run `python train.py --stage pointnet "
+                            f"--workdir {pointnet_workdir}`")
+        _, abstract = wd.abstract_model(config, "pointnet", 1)
+        step, (restored, _, meta) = ck.restore_first_good(
+            ck.candidates("best"), lambda step: (step, wd.restore(
+                ck, step, abstract, what="the PointNet++ of this config",
+                hint="train it with the same config")), log=log)
+    finally:
+        ck.close()
+    nnx.update(model.object_encoder.pointnet, restored["params"], restored["rest"])
+    log(f"PointNet++ initialized from {ck.directory} step {step} "
         f"(val class acc {meta.get('metrics', {}).get('val_class_acc', float('nan')):.3f})")
-    ck.close()
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -215,7 +139,7 @@ class Validator:
     """
 
     def __init__(self, stage: str, graphdef, val: SplitData, config, tokenizer,
-                 features: Optional[HintFeatures], train: Optional[SplitData] = None):
+                 features: Optional[Callable], train: Optional[SplitData] = None):
         self.stage, self.val, self.config, self.tokenizer = stage, val, config, tokenizer
         self.features, self.train = features, train
         self.encoder = embed.Encoder(graphdef, None, None) if stage == "coarse" else None
@@ -269,7 +193,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
     if stage not in STAGES:
         raise UserError(f"--stage must be one of {STAGES}")
     if stage != "pointnet":
-        check_t5_dir(config)
+        wd.check_t5_dir(config)
     workdir = Path(workdir).absolute()
     if workdir.exists() and not workdir.is_dir():
         raise UserError(f"--workdir {workdir} is a file, not a folder; choose another --workdir")
@@ -286,19 +210,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
 
 
 def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str, float]:
-    ckdir = workdir / "checkpoints" / stage
-    metric_name, mode = BEST_METRIC[stage]
+    ckdir = wd.checkpoint_dir(workdir, stage)
     if ckdir.exists() and any(ckdir.iterdir()) and not resume:
         raise UserError(f"{ckdir} already holds a {stage} run; pass --resume to continue it or "
                         "choose another --workdir")
     _check_family(workdir, config)
 
-    data_dir = resolve_data_dir(config, log=log)
+    data_dir = wd.resolve_data_dir(config, log=log)
     dataset = store.load_dataset(data_dir)
     train_data, val_data = SplitData(dataset, "train"), SplitData(dataset, "val")
     # T5 first: a T5 directory without weights fails before anything is written.
-    features = (HintFeatures(config, default_cache_dir(config))
-                if config.model.text.backbone == "t5" and stage != "pointnet" else None)
+    features = wd.hint_features(config) if stage != "pointnet" else None
     tokenizer = load_tokenizer(workdir, train_data)
 
     tc = getattr(config.train, stage)
@@ -308,26 +230,25 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
     if config.train.max_steps > 0:
         total = min(total, config.train.max_steps)
     if total <= 0:
-        raise UserError(f"train.{stage}.epochs={tc.epochs} gives no training step; set "
-                        f"--config.train.{stage}.epochs to 1 or more")
-    model = build_stage_model(config, stage, tokenizer.vocab_size)
+        raise UserError(f"{config_keys.stage_key(stage, 'epochs')}={tc.epochs} gives no "
+                        f"training step; set {config_keys.flag(config_keys.stage_key(stage, 'epochs'))} "
+                        "to 1 or more")
+    model = wd.build_stage_model(config, stage, tokenizer.vocab_size)
     if stage != "pointnet" and config.train.pointnet_checkpoint:
         load_pointnet_into(model, config.train.pointnet_checkpoint, config, log=log)
     elif stage != "pointnet" and getattr(model.object_encoder, "pointnet", None) is not None:
         log("PointNet++ starts from scratch (no train.pointnet_checkpoint given)")
-    graphdef, params, rest = steps.split_model(model)
+    graphdef, params, rest = split_model(model)
     del model
     tx = make_tx(tc, params)
-    state = steps.TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
-                             opt_state=tx.init(params))
-    ck = Checkpointer(str(ckdir), keep=config.train.keep_checkpoints, best_metric=metric_name,
-                      best_mode=mode)
+    state = steps.TrainState.create(params, rest, tx)
+    ck = wd.checkpointer(workdir, stage, keep=config.train.keep_checkpoints)
     if resume and ck.steps():
         state = _resume(ck, state, it, stage, log)
     elif resume:
         log(f"--resume: no checkpoint in {ckdir} yet, starting from scratch")
     # Only now that the run's state fits: a failed resume leaves the old config.json as it was.
-    (workdir / "config.json").write_text(config.to_json_best_effort(indent=1, sort_keys=True))
+    (workdir / wd.CONFIG_FILE).write_text(config.to_json_best_effort(indent=1, sort_keys=True))
 
     mesh = data_mesh(tc.batch_size)
     state = replicate(state, mesh)
@@ -347,12 +268,16 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
                disable=None)
     t_last, n_last = time.perf_counter(), 0
 
+    lower_lr = f"lower {config_keys.flag(config_keys.stage_key(stage, 'learning_rate'))} and --resume"
+
     def save(metrics):
+        model_item, train_item = steps.checkpoint_items(state)
         try:
-            ck.save(step, state, _meta(source, stage, config, metrics), metrics=metrics)
+            ck.save(step, model_item, wd.meta(stage, config, iterator=source.state(),
+                                              metrics=metrics), train=train_item, metrics=metrics)
         except NonFiniteStateError as e:
             raise TrainingError(f"{e} ({stage}); the last good checkpoint is kept in {ckdir}; "
-                                f"lower --config.train.{stage}.learning_rate and --resume") from None
+                                f"{lower_lr}") from None
 
     try:
         with StopSignals() as stop:
@@ -373,7 +298,7 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
                 if not math.isfinite(loss):
                     raise TrainingError(f"non-finite loss ({loss}) at {stage} step {step}; "
                                         f"stopped. The last good checkpoint is kept in {ckdir}; "
-                                        f"lower --config.train.{stage}.learning_rate and --resume")
+                                        f"{lower_lr}")
                 n_last += int(batch["valid"].sum())
                 if step % config.train.log_every == 0 or step == total:
                     dt = time.perf_counter() - t_last
@@ -412,30 +337,27 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
 
 def _resume(ck: Checkpointer, state: steps.TrainState, it, stage: str, log) -> steps.TrainState:
     """The newest good step of ``ck`` restored into ``state``'s structure; ``it`` moved to it."""
+    fresh = ("resume with the config the run was started with, or train into a fresh --workdir")
+    model_target, train_target = steps.checkpoint_items(state)
+
     def restore(step):
-        try:
-            restored, meta = ck.restore(step, state)
-        except CheckpointError:
-            raise
-        except Exception as e:  # noqa: BLE001 - Orbax raises many types for a misfit tree
-            raise UserError(f"{ck.step_dir(step)} does not fit the {stage} model of this config "
-                            f"({one_line(e)[:200]}); resume with the config the run was started "
-                            "with, or train into a fresh --workdir") from None
+        model, train, meta = wd.restore(ck, step, model_target, train_target,
+                                        what=f"the {stage} model of this config", hint=fresh)
+        if train is None:  # converted weights: no optimizer state, so a fresh one at their step
+            log(f"{ck.step_dir(step)} holds no optimizer state; starting a fresh one")
+            train = {**train_target, "step": jnp.asarray(step, jnp.int32)}
         try:
             it.restore(meta["iterator"])
         except (KeyError, TypeError, ValueError) as e:
             raise UserError(f"{ck.step_dir(step)}: its data position does not fit this config "
                             f"({one_line(e)}); resume with the config the run was started "
                             "with") from None
-        return restored
+        return steps.TrainState(step=train["step"], params=model["params"], rest=model["rest"],
+                                opt_state=train["opt_state"])
 
     restored = ck.restore_first_good(ck.candidates("latest"), restore, log=log, quarantine=True)
     log(f"resumed {stage} from {ck.directory} step {int(restored.step)}")
     return restored
-
-
-class Preempted(RuntimeError):
-    """SIGTERM / SIGINT stopped the run after saving a checkpoint; ``--resume`` continues it."""
 
 
 class StopSignals:
@@ -461,16 +383,9 @@ class StopSignals:
             signal.signal(s, handler)
 
 
-def _meta(source, stage, config, metrics) -> dict:
-    return {"iterator": source.state(), "stage": stage, "family": config.model.family,
-            "config": json.loads(config.to_json_best_effort()), "metrics": metrics or {}}
-
-
 def _check_family(workdir: Path, config) -> None:
     """A work dir holds one model family; mixing them would load incompatible checkpoints."""
-    path = workdir / "config.json"
-    if path.exists():
-        old = json.loads(path.read_text()).get("model", {}).get("family")
-        if old and old != config.model.family:
-            raise UserError(f"work dir {workdir} holds a {old!r} model, not {config.model.family!r}; "
-                            "choose another --workdir")
+    old = wd.read_family(workdir)
+    if old and old != config.model.family:
+        raise UserError(f"work dir {workdir} holds a {old!r} model, not {config.model.family!r}; "
+                        "choose another --workdir")

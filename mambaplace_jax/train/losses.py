@@ -5,14 +5,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-
-def _l2_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
+from mambaplace_jax.models import l2_normalize
 
 
 def contrastive_loss(text: jax.Array, cells: jax.Array, valid: jax.Array,
                      temperature: float = 0.1) -> jax.Array:
-    """Symmetric InfoNCE, the two directions summed (reference C.1), in a stable log-softmax form.
+    """Symmetric InfoNCE, the two directions summed (docs/reference.md, C.1), in a stable
+    log-softmax form.
 
     Args:
       text, cells: (B, D) embeddings of matching pairs (row i with row i); re-normalized here.
@@ -23,7 +22,7 @@ def contrastive_loss(text: jax.Array, cells: jax.Array, valid: jax.Array,
       Scalar mean over valid rows of -log p(cell_i | text_i) - log p(text_i | cell_i). Cells that
       appear twice in a batch count as negatives, as in the reference.
     """
-    s = _l2_normalize(text.astype(jnp.float32)) @ _l2_normalize(cells.astype(jnp.float32)).T
+    s = l2_normalize(text.astype(jnp.float32)) @ l2_normalize(cells.astype(jnp.float32)).T
     s = s / temperature
     pair = valid[:, None] & valid[None, :]
     s = jnp.where(pair, s, -jnp.inf)

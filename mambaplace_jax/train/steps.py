@@ -17,8 +17,10 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from mambaplace_jax.models import merge
 from mambaplace_jax.nn.pointnet import random_fps_start
 from mambaplace_jax.train import losses
+from mambaplace_jax.workdir import model_item
 
 
 @flax.struct.dataclass
@@ -27,6 +29,17 @@ class TrainState:
     params: Any
     rest: Any
     opt_state: Any
+
+    @classmethod
+    def create(cls, params, rest, tx: optax.GradientTransformation) -> "TrainState":
+        """Step 0 with a fresh optimizer state."""
+        return cls(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
+                   opt_state=tx.init(params))
+
+
+def checkpoint_items(state: TrainState) -> tuple[dict, dict]:
+    """The ``model`` and ``train`` checkpoint items of a state (see ``checkpointing``)."""
+    return model_item(state.params, state.rest), {"step": state.step, "opt_state": state.opt_state}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,17 +96,6 @@ def make_fine_loss(offset_weight: float):
         return loss, {"mean_error": jnp.sum(jnp.where(batch["valid"], err, 0))
                       / jnp.maximum(batch["valid"].sum(), 1)}
     return fine_loss
-
-
-def split_model(model: nnx.Module):
-    """``graphdef, params, rest`` — done once per run."""
-    return nnx.split(model, nnx.Param, ...)
-
-
-def merge(graphdef, params, rest) -> nnx.Module:
-    # copy=True: the merged module's variables belong to the current trace, so BatchNorm can
-    # update its statistics inside jax.grad under jax.jit.
-    return nnx.merge(graphdef, params, rest, copy=True)
 
 
 def make_train_step(graphdef, tx: optax.GradientTransformation, stage: Stage):

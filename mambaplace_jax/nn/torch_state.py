@@ -69,23 +69,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from mambaplace_jax.errors import ConversionError, one_line
+
 Path = tuple[Any, ...]
-
-
-class ConversionError(ValueError):
-    """A state dict does not fit a module. Attributes list the offending keys.
-
-    Attributes:
-      unused: source keys (after rename) that nothing consumed.
-      missing: torch keys the module needs that the source lacks.
-      mismatched: (torch key, source shape, transformed shape, target shape) tuples.
-    """
-
-    def __init__(self, message: str, *, unused=(), missing=(), mismatched=()):
-        super().__init__(message)
-        self.unused = list(unused)
-        self.missing = list(missing)
-        self.mismatched = list(mismatched)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -476,8 +462,6 @@ def _torch_load_message(path: str, e: BaseException) -> str:
     relayed. Any other message is relayed without terminal escape codes.
     """
     import pickle
-
-    from mambaplace_jax.errors import one_line
 
     msg = one_line(e)
     if isinstance(e, pickle.UnpicklingError) or "weights_only" in msg:

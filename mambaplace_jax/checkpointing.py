@@ -1,10 +1,18 @@
 """Checkpoints: Orbax ``CheckpointManager`` behind one small class, verified on restore.
 
-A checkpoint holds two items: ``state`` (the train-state pytree of arrays: params, batch stats,
-optimizer state, step, rng) and ``meta`` (JSON: the data-iterator state, the model family, the
-config). Orbax writes each step under a temporary name and commits it by rename, so a run killed
-mid-save leaves only complete steps behind. The latest ``keep`` steps are kept, plus the best one
-by the validation metric.
+A checkpoint step holds three items, so what only evaluates restores only what it needs:
+
+* ``model``: ``{"params", "rest"}`` (``nnx.Param`` and the other variables, e.g. BatchNorm
+  statistics) — all that evaluation, localization and conversion read;
+* ``train``: ``{"step", "opt_state"}`` — what a resumed run adds (absent in converted weights);
+* ``meta``: JSON (the data-iterator state, the model family, the config; ``workdir.meta``).
+
+Steps written before the split hold one ``state`` item (the whole train state); they restore
+through the same calls (``model`` / ``train`` read out of it), so older work dirs still load.
+
+Orbax writes each step under a temporary name and commits it by rename, so a run killed mid-save
+leaves only complete steps behind. The latest ``keep`` steps are kept, plus the best one by the
+validation metric.
 
 Verification: after a save, ``checksums.json`` in the step folder records the size and sha256 of
 every file of the step (written under a temporary name and renamed, as the dataset manifest). A
@@ -29,13 +37,10 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as policies
 
-from mambaplace_jax.errors import UserError
+from mambaplace_jax.errors import CheckpointError
 
 CHECKSUMS = "checksums.json"
-
-
-class CheckpointError(UserError):
-    """A checkpoint step that cannot be used (changed files, unreadable, non-finite arrays)."""
+LEGACY_ITEM = "state"  # the one train-state item of steps written before the split
 
 
 class NonFiniteStateError(ValueError):
@@ -56,6 +61,13 @@ def _all_finite(tree: Any) -> bool:
     leaves = [x for x in jax.tree.leaves(tree)
               if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
     return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+
+
+def _shape_dtype(x) -> jax.ShapeDtypeStruct:
+    """A restore target leaf; one without a placement (``jax.eval_shape``) goes to device 0."""
+    sharding = getattr(x, "sharding", None) or jax.sharding.SingleDeviceSharding(
+        jax.local_devices()[0])
+    return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
 
 def _file_digests(root: Path) -> dict[str, list]:
@@ -97,27 +109,30 @@ class Checkpointer:
             best_fn=(lambda m: m[best_metric]) if best_metric else None,
             best_mode=best_mode,
             preservation_policy=policies.AnyPreservationPolicy(keep_policies))
-        self._manager = ocp.CheckpointManager(self.directory, item_names=("state", "meta"),
-                                              options=options)
+        self._manager = ocp.CheckpointManager(
+            self.directory, item_names=("model", "train", "meta", LEGACY_ITEM), options=options)
         self._verified: set[int] = set()  # steps already hashed by this instance
 
     def step_dir(self, step: int) -> Path:
         return Path(self.directory) / str(step)
 
-    def save(self, step: int, state: Any, meta: dict, metrics: Optional[dict] = None) -> None:
-        """Write ``state`` and ``meta`` as ``step``; ``metrics`` ranks it for the best checkpoint.
+    def save(self, step: int, model: Any, meta: dict, *, train: Any = None,
+             metrics: Optional[dict] = None) -> None:
+        """Write ``model`` (and ``train`` when given) and ``meta`` as ``step``; ``metrics`` ranks
+        it for the best checkpoint.
 
         Raises:
-          NonFiniteStateError: ``state`` holds NaN / Inf (nothing is written).
+          NonFiniteStateError: ``model`` or ``train`` holds NaN / Inf (nothing is written).
         """
-        if not _all_finite(state):
+        if not _all_finite((model, train)):
             raise NonFiniteStateError(f"the state of step {step} holds non-finite values; "
                                       "not saved")
         if metrics is not None and self.best_metric is not None and self.best_metric not in metrics:
             metrics = None
-        self._manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
-            metrics=metrics, force=True)
+        items = {"model": ocp.args.StandardSave(model), "meta": ocp.args.JsonSave(meta)}
+        if train is not None:
+            items["train"] = ocp.args.StandardSave(train)
+        self._manager.save(step, args=ocp.args.Composite(**items), metrics=metrics, force=True)
         self._manager.wait_until_finished()
         d = self.step_dir(step)
         tmp = d / (CHECKSUMS + ".tmp")
@@ -180,20 +195,44 @@ class Checkpointer:
             raise CheckpointError(f"{self.step_dir(step)}: unreadable meta "
                                   f"({type(e).__name__})") from None
 
-    def restore(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
-        """Restore ``step`` into the structure, shapes and dtypes of ``abstract_state``.
+    def has_train_state(self, step: int) -> bool:
+        """Whether ``step`` can resume training (converted weights hold no optimizer state)."""
+        d = self.step_dir(step)
+        return (d / "train").is_dir() or (d / LEGACY_ITEM).is_dir()
+
+    def restore(self, step: int, model: Any, train: Any = None) -> tuple[Any, Any, dict]:
+        """Restore ``step`` into the structure, shapes and dtypes of ``model`` (and ``train``).
+
+        Returns ``(model, train, meta)``; ``train`` is None when not asked for or when the step
+        has none (``has_train_state``).
 
         Raises:
           CheckpointError: the step's files changed, or its arrays are not finite.
-          ValueError and Orbax's errors: the step does not fit ``abstract_state``.
+          ValueError and Orbax's errors: the step does not fit the targets.
         """
         self.verify(step)
-        target = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, abstract_state)
-        out = self._manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
-        if not _all_finite(out["state"]):
+        want_train = train is not None and self.has_train_state(step)
+        if (self.step_dir(step) / LEGACY_ITEM).is_dir():
+            target = {**model, **(train if want_train else {})}
+            target = jax.tree_util.tree_map(_shape_dtype, target)
+            out = self._manager.restore(step, args=ocp.args.Composite(
+                meta=ocp.args.JsonRestore(), **{LEGACY_ITEM: ocp.args.PyTreeRestore(
+                    target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
+                    partial_restore=True)}))
+            old = out[LEGACY_ITEM]
+            got_model = {k: old[k] for k in model}
+            got_train = {k: old[k] for k in train} if want_train else None
+        else:
+            items = {"model": ocp.args.StandardRestore(jax.tree_util.tree_map(_shape_dtype, model)),
+                     "meta": ocp.args.JsonRestore()}
+            if want_train:
+                items["train"] = ocp.args.StandardRestore(
+                    jax.tree_util.tree_map(_shape_dtype, train))
+            out = self._manager.restore(step, args=ocp.args.Composite(**items))
+            got_model, got_train = out["model"], out["train"] if want_train else None
+        if not _all_finite((got_model, got_train)):
             raise CheckpointError(f"{self.step_dir(step)} holds non-finite arrays")
-        return out["state"], dict(out["meta"])
+        return got_model, got_train, dict(out["meta"])
 
     def restore_first_good(self, steps: Iterable[int], restore: Callable[[int], Any], *,
                            log: Callable[[str], None] = print, quarantine: bool = False) -> Any:
