@@ -11,6 +11,7 @@ SIGTERM / SIGINT saves a checkpoint first and exits with 4 (continue it with ``-
 
 from __future__ import annotations
 
+import os
 import sys
 
 from mambaplace_jax.errors import ArgumentParser, UserError, run_main  # light: no JAX
@@ -26,14 +27,34 @@ def main(argv=None) -> int:
     p.add_argument("--workdir", default=None, help="default: runs/<family>-<size>")
     p.add_argument("--data", default=None, help="dataset directory (default: synthetic city)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    g = p.add_argument_group("multi-process (jax.distributed; on SLURM / Open MPI / TPU the "
+                             "environment supplies these and no flag is needed)")
+    g.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
+    g.add_argument("--num-processes", type=int, default=None)
+    g.add_argument("--process-id", type=int, default=None)
+    g.add_argument("--distributed-timeout", type=int, default=300, metavar="S",
+                   help="seconds to wait for the other processes to start, and for one that "
+                        "stopped answering before the others stop with an error (default 300)")
     args, rest = p.parse_known_args(argv)
     bad = [r for r in rest if not r.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
-    return run_main("train.py", lambda: _train(args, [r[len("--config."):] for r in rest]))
+    code = run_main("train.py", lambda: _train(args, [r[len("--config."):] for r in rest]))
+    if code and args.num_processes:
+        # A multi-process run that failed: leave now, not after JAX's shutdown barrier waits
+        # for the processes that are gone (and aborts).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def _train(args, overrides: list[str]) -> int:
+    from mambaplace_jax import parallel
+
+    # Before anything touches a device.
+    parallel.initialize(args.coordinator, args.num_processes, args.process_id,
+                        timeout_s=args.distributed_timeout, auto=True)
     from mambaplace_jax import config as cfg
 
     config = cfg.apply_overrides(cfg.load_config_file(args.config), overrides)

@@ -34,10 +34,12 @@ from typing import Any, Callable, Iterable, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as policies
 
 from mambaplace_jax.errors import CheckpointError
+from mambaplace_jax.parallel import barrier, fetch, is_primary
 
 CHECKSUMS = "checksums.json"
 LEGACY_ITEM = "state"  # the one train-state item of steps written before the split
@@ -58,9 +60,10 @@ logging.getLogger("absl").addFilter(_NoMetricsNote())
 
 
 def _all_finite(tree: Any) -> bool:
-    leaves = [x for x in jax.tree.leaves(tree)
+    # This process's copy of each array: replicated states hold the same values everywhere.
+    leaves = [x for x in jax.tree.leaves(fetch(tree))
               if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
-    return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+    return all(bool(np.all(np.isfinite(x))) for x in leaves)
 
 
 def _shape_dtype(x) -> jax.ShapeDtypeStruct:
@@ -134,10 +137,13 @@ class Checkpointer:
             items["train"] = ocp.args.StandardSave(train)
         self._manager.save(step, args=ocp.args.Composite(**items), metrics=metrics, force=True)
         self._manager.wait_until_finished()
-        d = self.step_dir(step)
-        tmp = d / (CHECKSUMS + ".tmp")
-        tmp.write_text(json.dumps({"version": 1, "files": _file_digests(d)}, sort_keys=True))
-        os.replace(tmp, d / CHECKSUMS)
+        barrier(f"checkpoint-{step}-written")  # every process's files are in place
+        if is_primary():
+            d = self.step_dir(step)
+            tmp = d / (CHECKSUMS + ".tmp")
+            tmp.write_text(json.dumps({"version": 1, "files": _file_digests(d)}, sort_keys=True))
+            os.replace(tmp, d / CHECKSUMS)
+        barrier(f"checkpoint-{step}-hashed")
 
     def steps(self) -> list[int]:
         return list(self._manager.all_steps())
@@ -258,10 +264,12 @@ class Checkpointer:
 
     def quarantine(self, step: int) -> Path:
         dest = Path(self.directory + ".corrupt") / str(step)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        if dest.exists():
-            shutil.rmtree(dest)
-        shutil.move(str(self.step_dir(step)), str(dest))
+        if is_primary():  # the processes of a run share the directory
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            if dest.exists():
+                shutil.rmtree(dest)
+            shutil.move(str(self.step_dir(step)), str(dest))
+        barrier(f"quarantine-{step}")
         self._manager.reload()
         return dest
 

@@ -6,7 +6,8 @@ below). ``run_main(prog, fn)`` turns a ``UserError``, an ``OSError`` (a disk, a 
 read-only file system) or a ``MemoryError`` into one line on stderr and the error's
 ``exit_code``: ``<prog>: error: <one line>`` and 2 for most, ``<prog>: <one line>`` and 3 for a
 run stopped by a non-finite loss (``TrainingError``), 4 for one stopped by SIGTERM / SIGINT after
-saving a checkpoint (``Preempted``). Anything else is a bug and traces back.
+saving a checkpoint (``Preempted``), 5 for a multi-process run that lost one of its processes
+(``ProcessLost``). Anything else is a bug and traces back.
 Light on purpose (standard library only): ``mambaplace --help`` must not import JAX.
 """
 
@@ -68,6 +69,12 @@ class TrainingError(UserError, RuntimeError):
     """The run cannot go on (e.g. a non-finite loss); the last good checkpoint is kept."""
 
     exit_code, label = 3, ""
+
+
+class ProcessLost(UserError, RuntimeError):
+    """Another process of a multi-process run stopped (crashed, killed, unreachable)."""
+
+    exit_code = 5
 
 
 class Preempted(UserError, RuntimeError):

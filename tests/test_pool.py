@@ -78,7 +78,7 @@ for family, stage in [("mambaplace", "coarse"), ("text2loc", "coarse"),
     c = cfg.base_config(family, "tiny")
     it = loop.make_iterator(stage, train, c, tok, train=True, batch_size=8, seed=0)
     graphdef, params, rest = split_model(workdir.build_stage_model(c, stage, tok.vocab_size))
-    tx = loop.make_tx(getattr(c.train, stage), params)
+    tx = loop.make_tx(stage, getattr(c.train, stage), params, it.batches_per_epoch)
     state = steps.TrainState.create(params, rest, tx)
     step = jax.jit(steps.make_train_step(graphdef, tx, loop.make_stage(stage, c)))
     losses = []

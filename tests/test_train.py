@@ -21,7 +21,7 @@ from mambaplace_jax import workdir
 from mambaplace_jax.models import split_model
 from mambaplace_jax.train import loop, steps
 from mambaplace_jax.checkpointing import Checkpointer
-from mambaplace_jax.parallel import replicate, shard_batch
+from mambaplace_jax.parallel import data_mesh, replicate, shard_batch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -40,7 +40,7 @@ def _setup(tiny_city, tmp_path, stage="coarse", family="mambaplace"):
                             batch_size=getattr(config.train, stage).batch_size, seed=0)
     model = workdir.build_stage_model(config, stage, tok.vocab_size)
     graphdef, params, rest = split_model(model)
-    tx = loop.make_tx(getattr(config.train, stage), params)
+    tx = loop.make_tx(stage, getattr(config.train, stage), params, it.batches_per_epoch)
     state = steps.TrainState.create(params, rest, tx)
     return config, it, graphdef, tx, state
 
@@ -272,3 +272,47 @@ def test_fine_training_sees_the_evaluation_object_order(tiny_city, tmp_path, fam
         seen += len(poses)
     assert seen >= train.num_poses - it.batch_size
     assert reordered > 0  # the test can tell the two orders apart on this city
+
+
+@pytest.mark.parametrize("stage", ["coarse", "fine"])
+def test_learning_rate_schedule_lives_in_the_optimizer(stage):
+    """The rate of update k is the reference's rate of epoch k // batches_per_epoch, exactly the
+    float32 value the host computes, and the optimizer applies it without the loop's help."""
+    tc = getattr(_tiny(**{f"train.{stage}.epochs": 7, f"train.{stage}.lr_gamma": 0.5,
+                          "train.coarse.lr_step": 2,
+                          "train.fine.warmup_epochs": 2}).train, stage)
+    schedule = loop.learning_rate_schedule(stage, tc, 3)
+    want = [np.float32(loop.epoch_learning_rate(stage, tc, min(k // 3, 6))) for k in range(25)]
+    assert len(set(want)) >= 3  # the test can tell epochs apart
+    assert [np.float32(schedule(jnp.asarray(k))) for k in range(25)] == want
+    params = {"w": jnp.ones(2)}
+    tx = loop.make_tx(stage, tc, params, 3)
+    opt_state = tx.init(params)
+    for k in range(8):
+        _, opt_state = tx.update({"w": jnp.ones(2)}, opt_state, params)
+        assert np.float32(opt_state.hyperparams["learning_rate"]) == want[k]
+    # The fine stage's fresh Adam after the warm-up keeps the count the schedule reads.
+    reset = loop.reset_moments(opt_state, tx, params)
+    assert int(reset.count) == 8 and int(reset.inner_state[0].count) == 0
+
+
+def test_training_steps_make_no_implicit_host_to_device_transfer(tiny_city, tmp_path,
+                                                                 monkeypatch):
+    config, it, graphdef, tx, state = _setup(tiny_city, tmp_path)
+    step_fn = jax.jit(steps.make_train_step(graphdef, tx, loop.make_stage("coarse", config)),
+                      donate_argnums=0)
+    mesh = data_mesh(config.train.coarse.batch_size)
+    state, rng = replicate(state, mesh), replicate(jax.random.PRNGKey(0), mesh)
+    first_bad = replicate(jnp.asarray(-1, jnp.int32), mesh)
+    state, _ = step_fn(state, shard_batch(next(it), mesh), rng)  # compile outside the guard
+    with jax.transfer_guard("disallow"):
+        for _ in range(3):
+            state, metrics = step_fn(state, shard_batch(next(it), mesh), rng)
+            first_bad = loop._first_non_finite(first_bad, metrics["loss"], state.step)
+    assert int(first_bad) == -1 and int(state.step) == 4
+    # The loop runs its steps under the guard: a batch handed over implicitly is refused.
+    monkeypatch.setattr(loop, "shard_batch", lambda batch, mesh: batch)
+    config = _tiny(**{"train.max_steps": 2, "data.prefetch": 0})
+    config.data.dir = str(tiny_city)
+    with pytest.raises(Exception, match="(?i)disallowed host-to-device"):
+        loop.train_and_evaluate(config, str(tmp_path / "w"), "coarse", log=lambda *_: None)

@@ -349,6 +349,10 @@ class BatchIterator:
         models).
       pmc_threshold, count_threshold, pmc_tol: PMC settings (reference 0.4, 1, 1e-7).
       reference_pad_objects: fill padding slots with reference "pad" objects.
+      rows: ``(start, stop)``: yield only these rows of each batch (a process's share of the
+        global batch in a multi-process run). The batch is built whole and then cut, so every
+        split of it gives the same rows and the same randomness as one process would; the
+        host work is not divided yet.
     """
 
     def __init__(self, data: SplitData, kind: str, batch_size: int, *, seed: int = 0,
@@ -359,7 +363,8 @@ class BatchIterator:
                  shuffle_hints: Optional[bool] = None, flip: Optional[bool] = None,
                  pmc_prob: Optional[float] = None, pmc_threshold: float = 0.4,
                  count_threshold: int = 1, pmc_tol: float = 1e-7,
-                 fine_order: Optional[str] = None, reference_pad_objects: bool = False):
+                 fine_order: Optional[str] = None, reference_pad_objects: bool = False,
+                 rows: Optional[tuple[int, int]] = None):
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
         if batch_size < 1:
@@ -393,6 +398,9 @@ class BatchIterator:
             raise ValueError(f"batch_size {batch_size} > {self.num_items} items with drop_last")
         self.epoch, self.batch = 0, 0
         self._order_epoch, self._order = -1, None
+        if rows is not None and not 0 <= rows[0] < rows[1] <= self.batch_size:
+            raise ValueError(f"rows {rows} are not a range of the batch of {self.batch_size}")
+        self.rows = rows
 
     # --------------------------------------------------------------------- state
 
@@ -457,6 +465,8 @@ class BatchIterator:
             raise StopIteration
         out = self.make_batch(self.epoch, self.batch)
         self.batch += 1
+        if self.rows is not None:
+            out = {k: v[self.rows[0]:self.rows[1]] for k, v in out.items()}
         return out
 
 

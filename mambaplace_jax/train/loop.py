@@ -5,7 +5,8 @@ What it writes is the work-dir layout of ``mambaplace_jax.workdir``.
 
 from __future__ import annotations
 
-import math
+import contextlib
+import os
 import signal
 import threading
 import time
@@ -24,11 +25,12 @@ from mambaplace_jax import config_keys, workdir as wd
 from mambaplace_jax.checkpointing import Checkpointer, NonFiniteStateError
 from mambaplace_jax.data import batching, store, text
 from mambaplace_jax.data.split_view import SplitData
-from mambaplace_jax.errors import Preempted, TrainingError, UserError, one_line
+from mambaplace_jax.errors import Preempted, ProcessLost, TrainingError, UserError, one_line
 from mambaplace_jax.eval import embed
 from mambaplace_jax.eval import metrics as embed_metrics
 from mambaplace_jax.models import STAGES, split_model
-from mambaplace_jax.parallel import data_mesh, replicate, shard_batch
+from mambaplace_jax.parallel import (any_process, data_mesh, fetch, is_primary, local,
+                                     process_rows, replicate, shard_batch)
 from mambaplace_jax.train import steps
 from mambaplace_jax.train.metrics_log import MetricsLog, plot_curves
 from mambaplace_jax.train.workdir_lock import WorkdirLock
@@ -41,16 +43,19 @@ def load_tokenizer(workdir: Path, train_data: SplitData) -> text.WordTokenizer:
     path = workdir / wd.TOKENIZER_FILE
     if path.exists():
         return text.WordTokenizer.from_json(path.read_text())
-    tok = text.WordTokenizer.build(train_data.sentences())
-    path.write_text(tok.to_json())
+    tok = text.WordTokenizer.build(train_data.sentences())  # the same in every process
+    if is_primary():
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(tok.to_json())
+        os.replace(tmp, path)  # another process never reads half a file
     return tok
 
 
 def make_iterator(stage: str, data: SplitData, config, tokenizer, *, train: bool, batch_size: int,
-                  seed: int) -> batching.BatchIterator:
+                  seed: int, rows: Optional[tuple[int, int]] = None) -> batching.BatchIterator:
     tc = getattr(config.train, stage)
     kind = {"pointnet": "objects", "coarse": "coarse", "fine": "fine"}[stage]
-    kw: dict[str, Any] = dict(seed=seed, shuffle=train, augment=train, drop_last=train,
+    kw: dict[str, Any] = dict(seed=seed, shuffle=train, augment=train, drop_last=train, rows=rows,
                               num_points=config.data.num_points,
                               reference_pad_objects=config.model.reference_quirks and stage == "fine")
     if kind != "objects":
@@ -75,11 +80,28 @@ def make_stage(stage: str, config) -> steps.Stage:
     return steps.Stage("fine", steps.make_fine_loss(config.train.fine.offset_weight))
 
 
-def make_tx(stage_config, params) -> optax.GradientTransformation:
-    """Adam with the learning rate as state, so the loop can set the epoch's rate."""
+def make_tx(stage: str, tc, params, batches_per_epoch: int) -> optax.GradientTransformation:
+    """Adam (AdamW with a decay) whose learning rate follows the stage's schedule on the step
+    count, inside the optimizer: the host never writes the rate into the state.
+
+    ``opt_state.count`` is the global step (``reset_moments`` keeps it, ``_resume`` sets it), and
+    ``opt_state.hyperparams["learning_rate"]`` is the rate of the latest update (what is logged).
+    """
     return optax.inject_hyperparams(
-        lambda learning_rate: steps.make_optimizer(learning_rate, stage_config.weight_decay, params)
-    )(learning_rate=stage_config.learning_rate)
+        lambda learning_rate: steps.make_optimizer(learning_rate, tc.weight_decay, params)
+    )(learning_rate=learning_rate_schedule(stage, tc, batches_per_epoch))
+
+
+def learning_rate_schedule(stage: str, tc, batches_per_epoch: int):
+    """``step -> rate`` of ``epoch_learning_rate`` at epoch ``step // batches_per_epoch``: a
+    per-epoch table (float32, the values the host computes) indexed on the device."""
+    table = jnp.asarray([epoch_learning_rate(stage, tc, e) for e in range(max(tc.epochs, 1))],
+                        jnp.float32)
+
+    def schedule(count):
+        return table[jnp.minimum(count // batches_per_epoch, table.shape[0] - 1)]
+
+    return schedule
 
 
 def epoch_learning_rate(stage: str, tc, epoch: int) -> float:
@@ -93,9 +115,17 @@ def epoch_learning_rate(stage: str, tc, epoch: int) -> float:
     return tc.learning_rate
 
 
-def set_learning_rate(opt_state, lr: float):
-    opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
-    return opt_state
+def reset_moments(opt_state, tx: optax.GradientTransformation, params):
+    """A fresh Adam state (the fine stage after its warm-up, as the reference re-creates its
+    optimizer), keeping the step count the schedule reads."""
+    return opt_state._replace(inner_state=tx.init(params).inner_state)
+
+
+@jax.jit
+def _first_non_finite(first: jax.Array, loss: jax.Array, step: jax.Array) -> jax.Array:
+    """The first step whose loss was not finite (-1 while none): tracked on the device, so the
+    loop reads it only when it logs, validates or saves."""
+    return jnp.where((first < 0) & ~jnp.isfinite(loss), step, first)
 
 
 def load_pointnet_into(model: nnx.Module, pointnet_workdir: str, config, *, log=print) -> None:
@@ -199,14 +229,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stage: s
         raise UserError(f"--workdir {workdir} is a file, not a folder; choose another --workdir")
     try:
         workdir.mkdir(parents=True, exist_ok=True)
-        probe = workdir / ".write-test"
+        probe = workdir / f".write-test-{os.getpid()}"
         probe.write_text("")
         probe.unlink()
     except OSError as e:
         raise UserError(f"work dir {workdir} is not writable ({e.strerror}); choose another "
                         "--workdir") from None
-    with WorkdirLock(workdir):
-        return _train(config, workdir, stage, resume=resume, log=log)
+    # One writer per work dir; in a multi-process run the processes share it, process 0 holds
+    # the lock and writes the files that are not checkpoints.
+    with WorkdirLock(workdir) if is_primary() else contextlib.nullcontext():
+        return _train(config, workdir, stage, resume=resume,
+                      log=log if is_primary() else (lambda *_: None))
 
 
 def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str, float]:
@@ -224,8 +257,10 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
     tokenizer = load_tokenizer(workdir, train_data)
 
     tc = getattr(config.train, stage)
+    mesh = data_mesh(tc.batch_size, all_processes=True)
     it = make_iterator(stage, train_data, config, tokenizer, train=True,
-                       batch_size=tc.batch_size, seed=config.seed)
+                       batch_size=tc.batch_size, seed=config.seed,
+                       rows=process_rows(tc.batch_size) if jax.process_count() > 1 else None)
     total = it.batches_per_epoch * tc.epochs
     if config.train.max_steps > 0:
         total = min(total, config.train.max_steps)
@@ -240,7 +275,7 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
         log("PointNet++ starts from scratch (no train.pointnet_checkpoint given)")
     graphdef, params, rest = split_model(model)
     del model
-    tx = make_tx(tc, params)
+    tx = make_tx(stage, tc, params, it.batches_per_epoch)
     state = steps.TrainState.create(params, rest, tx)
     ck = wd.checkpointer(workdir, stage, keep=config.train.keep_checkpoints)
     if resume and ck.steps():
@@ -248,24 +283,25 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
     elif resume:
         log(f"--resume: no checkpoint in {ckdir} yet, starting from scratch")
     # Only now that the run's state fits: a failed resume leaves the old config.json as it was.
-    (workdir / wd.CONFIG_FILE).write_text(config.to_json_best_effort(indent=1, sort_keys=True))
-
-    mesh = data_mesh(tc.batch_size)
+    if is_primary():
+        (workdir / wd.CONFIG_FILE).write_text(config.to_json_best_effort(indent=1,
+                                                                         sort_keys=True))
     state = replicate(state, mesh)
-    rng = jax.random.PRNGKey(config.seed)
+    rng = replicate(jax.random.PRNGKey(config.seed), mesh)
     train_step = jax.jit(steps.make_train_step(graphdef, tx, make_stage(stage, config)),
                          donate_argnums=0)
     warmup_steps = it.batches_per_epoch * tc.get("warmup_epochs", 0)
-    metrics_log = MetricsLog(workdir)
+    metrics_log = MetricsLog(workdir, enabled=is_primary())
     validator = Validator(stage, graphdef, val_data, config, tokenizer, features,
                           train=train_data if stage == "coarse" else None)
     source = batching.Prefetch(it, depth=config.data.prefetch) if config.data.prefetch else it
     log(f"training {config.model.family} {stage} on {data_dir} -> {workdir} "
         f"({total} steps, batch {tc.batch_size}, {mesh.devices.size} device(s))")
     val_metrics: dict[str, float] = {}
-    step = int(state.step)
+    step = int(fetch(state.step))
     bar = tqdm(total=total, initial=step, desc=f"{stage}", unit="step", dynamic_ncols=True,
-               disable=None)
+               disable=None if is_primary() else True)
+    processes = jax.process_count()
     t_last, n_last = time.perf_counter(), 0
 
     lower_lr = f"lower {config_keys.flag(config_keys.stage_key(stage, 'learning_rate'))} and --resume"
@@ -279,58 +315,78 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
             raise TrainingError(f"{e} ({stage}); the last good checkpoint is kept in {ckdir}; "
                                 f"{lower_lr}") from None
 
+    first_bad = replicate(jnp.asarray(-1, jnp.int32), mesh)
+
+    def check_loss():
+        """Stop on a non-finite loss before anything reads or saves the state it produced."""
+        if (bad := int(fetch(first_bad))) >= 0:
+            raise TrainingError(f"non-finite loss at {stage} step {bad}; stopped. The last good "
+                                f"checkpoint is kept in {ckdir}; {lower_lr}")
+
     try:
         with StopSignals() as stop:
             while step < total:
                 epoch = step // it.batches_per_epoch
                 if warmup_steps and step == warmup_steps:
-                    state = state.replace(opt_state=replicate(tx.init(state.params), mesh))
-                state = state.replace(opt_state=set_learning_rate(
-                    state.opt_state, epoch_learning_rate(stage, tc, epoch)))
+                    state = state.replace(opt_state=replicate(
+                        reset_moments(state.opt_state, tx, state.params), mesh))
                 batch = next(source)
                 if features is not None:
                     batch = features(batch)
-                # The state is donated: a non-finite loss stops before anything is saved, so the
-                # checkpoints on disk stay the last good ones.
-                state, metrics = train_step(state, shard_batch(batch, mesh), rng)
+                # The hot path never waits on the device nor copies to it implicitly: the batch
+                # goes over explicitly, the loss is checked on the device (read when used).
+                global_batch = shard_batch(batch, mesh)
+                with jax.transfer_guard_host_to_device("disallow"):
+                    state, metrics = train_step(state, global_batch, rng)
+                    first_bad = _first_non_finite(first_bad, metrics["loss"], state.step)
                 step += 1
-                loss = float(metrics["loss"])
-                if not math.isfinite(loss):
-                    raise TrainingError(f"non-finite loss ({loss}) at {stage} step {step}; "
-                                        f"stopped. The last good checkpoint is kept in {ckdir}; "
-                                        f"{lower_lr}")
-                n_last += int(batch["valid"].sum())
+                n_last += int(batch["valid"].sum()) * processes  # the global batch's
+                end_of_epoch = step % it.batches_per_epoch == 0 or step == total
                 if step % config.train.log_every == 0 or step == total:
+                    check_loss()
+                    got = fetch({**metrics, "lr": state.opt_state.hyperparams["learning_rate"]})
                     dt = time.perf_counter() - t_last
-                    row = {"step": step, "stage": stage, "epoch": epoch,
-                           "lr": float(state.opt_state.hyperparams["learning_rate"]),
+                    row = {"step": step, "stage": stage, "epoch": epoch, "lr": float(got.pop("lr")),
                            "samples_per_s": n_last / max(dt, 1e-9),
-                           **{k: float(v) for k, v in metrics.items()}}
+                           **{k: float(v) for k, v in got.items()}}
                     metrics_log.write(row)
-                    bar.set_postfix(loss=f"{loss:.4f}", sps=f"{row['samples_per_s']:.0f}")
+                    bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{row['samples_per_s']:.0f}")
                     t_last, n_last = time.perf_counter(), 0
                 bar.update(1)
-                end_of_epoch = step % it.batches_per_epoch == 0 or step == total
                 if end_of_epoch:
-                    val_metrics = validator(state)
+                    check_loss()
+                    val_metrics = validator(local(state))  # each process validates whole
                     metrics_log.write({"step": step, "stage": stage, "split": "val",
                                        "epoch": epoch, **val_metrics})
                     log(f"{stage} epoch {epoch + 1}: " + ", ".join(
                         f"{k}={v:.4f}" for k, v in sorted(val_metrics.items())))
-                stopping = stop.signal  # read once: a signal from here on waits a step
-                if end_of_epoch or step % tc.checkpoint_every == 0 or stopping:
+                # Read once (a signal from here on waits a step). Several processes must agree
+                # to save together: they compare at log and checkpoint steps only.
+                boundary = end_of_epoch or step % tc.checkpoint_every == 0
+                stopping = (stop.signal if processes == 1 else any_process(
+                    stop.signal, every=boundary or step % config.train.log_every == 0))
+                if boundary or stopping:
+                    check_loss()
                     save(val_metrics if end_of_epoch else None)
                 if stopping and step < total:
-                    raise Preempted(f"stopped by {stop.signal} at {stage} step {step}; the "
+                    raise Preempted(f"stopped by {stopping} at {stage} step {step}; the "
                                     f"checkpoint is saved in {ckdir}; continue with --resume")
         best = ck.best_step()
+    except jax.errors.JaxRuntimeError as e:
+        if processes == 1:
+            raise
+        raise ProcessLost(f"another process of this {processes}-process run stopped or cannot be "
+                          f"reached ({one_line(e, 200)}); the processes wait for each other "
+                          f"--distributed-timeout seconds. The last checkpoint is in {ckdir}: "
+                          "start all processes again with --resume") from None
     finally:
         bar.close()
         if source is not it:
             source.close()
         metrics_log.close()
         ck.close()
-    plot_curves(metrics_log.rows(), workdir / f"curves_{stage}.png", stage=stage)
+    if is_primary():
+        plot_curves(metrics_log.rows(), workdir / f"curves_{stage}.png", stage=stage)
     log(f"done: {stage} -> {workdir} (best checkpoint: step {best})")
     return val_metrics
 
@@ -352,8 +408,13 @@ def _resume(ck: Checkpointer, state: steps.TrainState, it, stage: str, log) -> s
             raise UserError(f"{ck.step_dir(step)}: its data position does not fit this config "
                             f"({one_line(e)}); resume with the config the run was started "
                             "with") from None
+        # The schedule reads the optimizer's count as the global step; steps saved before the
+        # schedule moved into the optimizer may hold another count (reset after a warm-up).
+        # A copy: the step and the count must not share a buffer (the state is donated).
+        opt_state = train["opt_state"]._replace(count=jnp.array(train["step"], jnp.int32,
+                                                                copy=True))
         return steps.TrainState(step=train["step"], params=model["params"], rest=model["rest"],
-                                opt_state=train["opt_state"])
+                                opt_state=opt_state)
 
     restored = ck.restore_first_good(ck.candidates("latest"), restore, log=log, quarantine=True)
     log(f"resumed {stage} from {ck.directory} step {int(restored.step)}")

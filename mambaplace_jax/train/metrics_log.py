@@ -15,17 +15,21 @@ class MetricsLog:
     A resumed run appends to the same file; ``rows()`` reads it back (the plots use it).
     """
 
-    def __init__(self, workdir: str | os.PathLike, *, tensorboard: bool = True):
+    def __init__(self, workdir: str | os.PathLike, *, tensorboard: bool = True,
+                 enabled: bool = True):
         self.path = Path(workdir) / "metrics.jsonl"
+        self.enabled = enabled  # False: a process of a multi-process run other than process 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tb = None
-        if tensorboard:
+        if tensorboard and enabled:
             from tensorboardX import SummaryWriter  # light, no TensorFlow needed
 
             self._tb = SummaryWriter(str(Path(workdir) / "tensorboard"))
 
     def write(self, row: dict[str, Any]) -> None:
         """``row`` must hold ``step`` and ``stage``; other numeric entries become scalars."""
+        if not self.enabled:
+            return
         clean = {k: (float(v) if hasattr(v, "__float__") and not isinstance(v, (bool, int, str))
                      else v) for k, v in row.items()}
         with open(self.path, "a") as f:
