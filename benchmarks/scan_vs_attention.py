@@ -10,9 +10,15 @@ Implementations (fp32):
   associative / sequential       ``mambaplace_jax.nn.ssm.selective_scan`` core only, inputs
                                  x, delta (B, L, D), A (D, N), B, C (B, L, N), D (D,)
   associative_ckpt / sequential_ckpt   the same with ``checkpoint=True``
+  associative_before / sequential_before   the same from another copy of ``ssm.py`` given with
+                                 ``--before PATH`` (``git show REV:mambaplace_jax/nn/ssm.py > PATH``),
+                                 for before/after ratios measured in one run
   mha                            plain jnp causal MHA on (B, L, D): QKV projections, full
                                  (B, H, L, L) softmax, output projection; D = H * head_dim
 Backward is ``jax.grad`` of ``sum(f(...))`` with respect to every input (weights included).
+
+The scans also run at ``--long-lengths`` (default 4096 8192; attention's (B, H, L, L) scores would
+need 16 GiB at 8192), the ``_before`` rows only up to 2048.
 
 Usage:
   python -m benchmarks.scan_vs_attention --quick
@@ -33,8 +39,13 @@ import sys
 import time
 
 IMPLS = ("associative", "sequential", "mha")
-ALL_IMPLS = ("associative", "sequential", "associative_ckpt", "sequential_ckpt", "mha")
+ALL_IMPLS = (
+    "associative", "sequential", "associative_ckpt", "sequential_ckpt", "associative_before",
+    "sequential_before", "mha",
+)
 LENGTHS = (8, 16, 32, 64, 128, 256, 512, 1024, 2048)
+LONG_LENGTHS = (4096, 8192)  # scans only
+BEFORE_MAX_L = 2048  # the autodiff-through-scan versions need ~4-13 GiB beyond this
 QUICK_LENGTHS = (8, 64, 256)
 
 
@@ -46,12 +57,23 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def _build(impl: str, length: int, batch: int, d_inner: int, d_state: int, heads: int):
+def _load_ssm(before: str | None):
+    if before is None:
+        from mambaplace_jax.nn import ssm
+
+        return ssm
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ssm_before", before)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _build(impl: str, length: int, batch: int, d_inner: int, d_state: int, heads: int, before=None):
     """Returns (f, args) with f(*args) -> (B, L, D)."""
     import jax
     import jax.numpy as jnp
-
-    from mambaplace_jax.nn import ssm
 
     keys = jax.random.split(jax.random.key(0), 8)
     x = jax.random.normal(keys[0], (batch, length, d_inner), jnp.float32)
@@ -72,7 +94,9 @@ def _build(impl: str, length: int, batch: int, d_inner: int, d_state: int, heads
 
         return mha, (x, *ws)
 
-    mode, _, ckpt = impl.partition("_")
+    mode, _, variant = impl.partition("_")
+    ckpt = variant == "ckpt"
+    ssm = _load_ssm(before if variant == "before" else None)
     delta = jax.nn.softplus(jax.random.normal(keys[1], (batch, length, d_inner)) - 2.0)
     A = -jnp.exp(jax.random.normal(keys[2], (d_inner, d_state)))
     B = jax.random.normal(keys[3], (batch, length, d_state))
@@ -80,7 +104,7 @@ def _build(impl: str, length: int, batch: int, d_inner: int, d_state: int, heads
     D = jnp.ones((d_inner,))
 
     def scan(*a):
-        return ssm.selective_scan(*a, mode=mode, checkpoint=bool(ckpt))
+        return ssm.selective_scan(*a, mode=mode, checkpoint=ckpt)
 
     return scan, (x, delta, A, B, C, D)
 
@@ -102,7 +126,7 @@ def worker(impl: str, length: int, passname: str, a: argparse.Namespace) -> dict
     import jax
     import jax.numpy as jnp
 
-    fwd, args = _build(impl, length, a.batch, a.d_inner, a.d_state, a.heads)
+    fwd, args = _build(impl, length, a.batch, a.d_inner, a.d_state, a.heads, a.before)
     f = fwd
     if passname == "fwdbwd":
         f = jax.grad(lambda *v: jnp.sum(fwd(*v)), argnums=tuple(range(len(args))))
@@ -132,6 +156,8 @@ def _run_config(impl: str, length: int, passname: str, a: argparse.Namespace) ->
     cmd = [sys.executable, "-m", "benchmarks.scan_vs_attention", "--worker", impl, str(length), passname]
     cmd += ["--batch", str(a.batch), "--d-inner", str(a.d_inner), "--d-state", str(a.d_state)]
     cmd += ["--heads", str(a.heads), "--mem-limit-gb", str(a.mem_limit_gb)]
+    if a.before:
+        cmd += ["--before", a.before]
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # one host device
     env.setdefault("JAX_PLATFORMS", "cpu")
     try:
@@ -148,6 +174,9 @@ def sweep(a: argparse.Namespace) -> list[dict]:
     records = []
     for length in a.lengths:
         for impl in a.impls:
+            long_mha = impl == "mha" and length in a.long_lengths
+            if long_mha or (impl.endswith("_before") and length > BEFORE_MAX_L):
+                continue
             rec = {"impl": impl, "L": length, "batch": a.batch, "d_inner": a.d_inner, "d_state": a.d_state}
             rec["load1"] = os.getloadavg()[0]  # other work on the machine skews timings
             fwd = _run_config(impl, length, "fwd", a)
@@ -184,6 +213,7 @@ COLUMNS = (
     ("peak RSS Δ MiB", "peak_mb", ".0f"),
     ("XLA fwd MiB", "xla_fwd_mb", ".0f"),
     ("XLA fwd+bwd MiB", "xla_fwdbwd_mb", ".0f"),
+    ("load", "load1", ".1f"),
 )
 
 
@@ -247,6 +277,9 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help=f"L in {QUICK_LENGTHS} only")
     p.add_argument("--lengths", type=int, nargs="+", default=None)
+    p.add_argument("--long-lengths", type=int, nargs="*", default=None,
+                   help=f"scan-only lengths added to the sweep (default {LONG_LENGTHS}; none with --quick)")
+    p.add_argument("--before", default=None, help="an older ssm.py for the *_before impls")
     p.add_argument("--impls", nargs="+", choices=ALL_IMPLS, default=None, help=f"default {IMPLS}")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--d-inner", type=int, default=256)
@@ -264,13 +297,19 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(worker(impl, int(length), passname, a)))
         return
 
-    a.lengths = a.lengths or (QUICK_LENGTHS if a.quick else LENGTHS)
-    a.impls = a.impls or IMPLS
+    if a.long_lengths is None:
+        a.long_lengths = () if (a.quick or a.lengths) else LONG_LENGTHS
+    a.lengths = list(a.lengths or (QUICK_LENGTHS if a.quick else LENGTHS)) + list(a.long_lengths)
+    a.impls = a.impls or IMPLS + (("associative_before", "sequential_before") if a.before else ())
+    if any(i.endswith("_before") for i in a.impls) and not a.before:
+        p.error("the *_before impls need --before PATH")
     print(json.dumps(_versions()))
+    print(f"loadavg before: {open('/proc/loadavg').read().strip()}")
     print(markdown_table([]))
     t0 = time.perf_counter()
     records = sweep(a)
-    print(f"\nsweep took {time.perf_counter() - t0:.0f} s\n")
+    print(f"\nsweep took {time.perf_counter() - t0:.0f} s")
+    print(f"loadavg after: {open('/proc/loadavg').read().strip()}\n")
     print(markdown_table(records))
     if a.json:
         os.makedirs(os.path.dirname(a.json) or ".", exist_ok=True)

@@ -2,12 +2,14 @@
 
 import contextlib
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from jax.extend import core as jex_core
 
 from mambaplace_jax.nn import ssm
 from mambaplace_jax.convert import ConversionError, load_torch_state
@@ -135,6 +137,90 @@ def test_gradients_match_python_loop(variant, reverse, dtype):
                 got = _grads(lambda *a: scan(*a, mode=mode, reverse=reverse, checkpoint=checkpoint), args, weight)
                 for g, w in zip(got, want, strict=True):
                     np.testing.assert_allclose(g, w, rtol=TOL[dtype], atol=TOL[dtype])
+
+
+def _s6_jnp(x, delta, A, B, C, D, *, reverse=False, mask=None):
+    """_s6_numpy in jnp (unrolled, so jax.grad of it is plain autodiff of the recurrence)."""
+    h, ys = jnp.zeros((x.shape[0], x.shape[2], A.shape[1]), x.dtype), [None] * x.shape[1]
+    for t in range(x.shape[1] - 1, -1, -1) if reverse else range(x.shape[1]):
+        upd = jnp.exp(delta[:, t, :, None] * A) * h + (delta[:, t] * x[:, t])[:, :, None] * B[:, t, None, :]
+        h = upd if mask is None else jnp.where(mask[:, t, None, None], upd, h)
+        ys[t] = jnp.einsum("bdn,bn->bd", h, C[:, t]) + D * x[:, t]
+    return jnp.stack(ys, 1)
+
+
+def _ssd_jnp(x, dt, A, B, C, D, *, reverse=False, mask=None):
+    """_ssd_numpy in jnp."""
+    rep = x.shape[2] // B.shape[2]
+    B, C = jnp.repeat(B, rep, axis=2), jnp.repeat(C, rep, axis=2)
+    h, ys = jnp.zeros((*x.shape[:1], *x.shape[2:], B.shape[-1]), x.dtype), [None] * x.shape[1]
+    for t in range(x.shape[1] - 1, -1, -1) if reverse else range(x.shape[1]):
+        a = jnp.exp(dt[:, t] * A)[:, :, None, None]
+        upd = a * h + (dt[:, t, :, None] * x[:, t])[..., None] * B[:, t, :, None, :]
+        h = upd if mask is None else jnp.where(mask[:, t, None, None, None], upd, h)
+        ys[t] = jnp.einsum("bhpn,bhn->bhp", h, C[:, t]) + D[:, None] * x[:, t]
+    return jnp.stack(ys, 1)
+
+
+@pytest.mark.parametrize(
+    ("variant", "reverse", "masked", "dtype"),
+    [(v, r, r, np.float64) for v in ("s6", "ssd") for r in (False, True)]
+    + [(v, True, True, np.float32) for v in ("s6", "ssd")]
+    + [("s6", False, True, np.float64), ("ssd", True, False, np.float64)],
+)
+def test_custom_vjp_matches_autodiff_across_chunks(variant, reverse, masked, dtype, monkeypatch):
+    """The hand-written backward against jax.grad of the plain recurrence over L = 10 steps: 4
+    chunks of 3 (2 padded steps) in sequential mode; 3 chunks of 4 in associative mode, their
+    backward 2 chunks at a time (so a remainder group of 1) and one at a time; chunks of 1."""
+    rng = np.random.default_rng(6)
+    if variant == "s6":
+        args, scan, ref = _s6_inputs(rng, dtype, length=10), ssm.selective_scan, _s6_jnp
+    else:
+        args, scan, ref = _ssd_inputs(rng, dtype, length=10), ssm.selective_scan_ssd, _ssd_jnp
+    mask = None
+    if masked:
+        mask = rng.random(args[0].shape[:2]) > 0.4
+        mask[:, 0] = mask[:, -1] = False  # masked ends, as with left/right padding
+        mask = jnp.asarray(mask)
+    weight = rng.normal(size=args[0].shape).astype(dtype)
+    with _x64(dtype):
+        want = _grads(lambda *a: ref(*a, reverse=reverse, mask=mask), args, weight)
+        for chunk, mode, group in [(3, "sequential", 1), (4, "associative", 2), (1, "associative", 1)]:
+            monkeypatch.setattr(ssm, "_CHUNK", chunk)
+            monkeypatch.setattr(ssm, "_assoc_group", lambda group=group: group)
+            got = _grads(lambda *a: scan(*a, mode=mode, reverse=reverse, mask=mask), args, weight)
+            for name, g, w in zip("x delta A B C D".split(), got, want, strict=True):
+                assert g.dtype == dtype
+                np.testing.assert_allclose(
+                    g, w, rtol=TOL[dtype], atol=TOL[dtype], err_msg=f"chunk {chunk} {mode} d{name}"
+                )
+
+
+def _largest_array(jaxpr) -> int:
+    """Elements of the largest value any equation of ``jaxpr`` makes, loop bodies included."""
+    sizes = [0]
+    for eqn in jaxpr.eqns:
+        sizes += [math.prod(v.aval.shape) for v in eqn.outvars if hasattr(v.aval, "shape")]
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (list, tuple)) else (param,):
+                if isinstance(sub, jex_core.ClosedJaxpr):
+                    sizes.append(_largest_array(sub.jaxpr))
+                elif isinstance(sub, jex_core.Jaxpr):
+                    sizes.append(_largest_array(sub))
+    return max(sizes)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_backward_never_builds_whole_length_states(mode):
+    """The states are recomputed chunk by chunk in backward: no value in the fwd+bwd program has
+    a quarter of the (B, L, D, N) states' elements (autodiff through the plain scans, before the
+    custom VJP, stored all of them)."""
+    rng = np.random.default_rng(7)
+    args = _s6_inputs(rng, np.float32, batch=1, length=256, d=8, n=8)
+    sargs = _ssd_inputs(rng, np.float32, batch=1, length=256, nheads=2, headdim=4, ngroups=1, n=8)
+    for fn, a, states in [(ssm.selective_scan, args, 256 * 8 * 8), (ssm.selective_scan_ssd, sargs, 256 * 2 * 4 * 8)]:
+        grad = jax.grad(lambda *v, fn=fn: jnp.sum(fn(*v, mode=mode)), argnums=tuple(range(6)))
+        assert _largest_array(jax.make_jaxpr(grad)(*a).jaxpr) <= states // 4
 
 
 @pytest.mark.parametrize("reverse", [False, True])

@@ -8,21 +8,40 @@ implementation uses (mamba_ssm ``selective_scan_ref``, mambapy, HF ``Mamba2Mixer
     h_t = a_t * h_{t-1} + b_t         # h_0 = 0
     y_t = <C_t, h_t> + D * x_t
 
-Two interchangeable evaluation modes:
+The scan has a hand-written backward (``jax.custom_vjp``), the one of mamba_ssm's CUDA kernel
+(``csrc/selective_scan/selective_scan_bwd_kernel.cuh``, wrapped by
+``mamba_ssm/ops/selective_scan_interface.py``): the state gradient runs the reverse recurrence
+``g_t = a_{t+1} g_{t+1} + C_t dy_t``, and the gradients of delta, A, B, C and x follow from g_t,
+a_t and h_{t-1} step by step. The forward keeps one state per chunk of K steps; backward
+recomputes a chunk's states from it (as the CUDA kernel does, per chunk of up to 2048 steps),
+so no (B, L, D, N) tensor is kept for the whole length. Plain autodiff of a scan stores every
+step's intermediates and runs a generic transposed loop.
 
-* ``"associative"``: ``jax.lax.associative_scan`` over ``(a, b)`` pairs along the time axis
-  (log-depth; materialises the (B, L, D, N) decay and input tensors).
-* ``"sequential"``: ``jax.lax.scan`` whose step computes the discretization itself, so the
-  forward never builds (B, L, D, N) inputs.
+Two interchangeable evaluation modes, both chunked:
+
+* ``"sequential"``: ``jax.lax.scan`` over the chunks and over the steps in each; a step computes
+  a_t, b_t, h_t and y_t. Backward: a reverse scan over the chunks; each recomputes its states
+  from its saved start state (one forward scan), then runs the reverse recurrence with the step's
+  input gradients fused into the step.
+* ``"associative"``: all chunks side by side. A K-step ``lax.scan`` runs every chunk from a zero
+  state at once (its step computes a_t, b_t, so nothing (B, L, D, N) is built),
+  ``jax.lax.associative_scan`` composes the L/K chunk maps ``h -> (prod a) h + local`` into each
+  chunk's start state, and a second K-step pass from those gives the outputs (log-depth across
+  chunks). Backward: the same for the reverse recurrence (each chunk's outgoing gradient carry
+  from zero, an associative scan right to left for the incoming ones); then the chunks are
+  independent and each runs the sequential mode's chunk backward (``_assoc_group`` at a time).
 
 The scan runs in float32 at least (float64 when an input is float64) whatever the input dtype; the
 output has ``x``'s dtype. Masked steps leave the state unchanged: ``delta`` is set to 0 there
 before ``exp`` (decay 1, input 0), so no ``inf * 0`` can appear in the forward or the gradients.
+``reverse`` flips the time axis around the same left-to-right core.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,17 +50,33 @@ Array = jax.Array
 
 SCAN_MODES = ("associative", "sequential")
 
+# Steps per chunk, both modes: the forward keeps one state per chunk for backward, and the
+# backward holds two (K, B, D, N) tensors per chunk in work. On CPU (B=8, D=256, N=16, L=256 and
+# 1024) K = 8..64 were within noise in fwd+bwd, K >= 128 1.4-1.7x slower (out of cache).
+_CHUNK = 32  # read when tracing: tests shrink it to get several chunks from tiny inputs
+
+
+def _assoc_group() -> int:
+    """Chunks whose backward the associative mode runs at once (vmapped), after its associative
+    scans have made the chunks independent. On CPU one: vmapping 8 was 2x slower in fwd+bwd at
+    L=256 and it multiplies the working set. Elsewhere 8, so that the backward keeps some of the
+    parallelism the mode is for (not measured here: no accelerator was available)."""
+    return 1 if jax.default_backend() == "cpu" else 8
+
 
 def default_scan_mode(backend: str | None = None) -> str:
     """The scan mode used when ``mode=None``: ``"sequential"`` on CPU, ``"associative"`` elsewhere.
 
-    Measured with ``benchmarks/scan_vs_attention.py`` (2-core CPU shared with other jobs, load
-    average 7-9, jax 0.10.2, fp32, B=8, D=256, N=16, L=8..2048; BENCHMARKS.md): ``lax.scan``
-    was faster than ``associative_scan`` in forward+backward at every L but L=8 (a tie; 2.2-4.4x
-    from L=16 on), in forward at every L but L=16 (3-35x from L=32 on), compiled 1.9-7.4x faster
-    (fwd+bwd) and needed 3-4x less memory (XLA fwd+bwd buffers 870 vs 3339 MiB at L=2048). No
-    accelerator was available for this measurement; there the log-depth scan is the published
-    winner (jax-anchors.md section 4.6), so accelerators default to "associative".
+    Measured with ``benchmarks/scan_vs_attention.py`` after the custom VJP (2-core CPU shared with
+    another engineer's test runs, 1-minute load average 3.7-7.4, jax 0.10.2, fp32, B=8, D=256,
+    N=16, L=8..8192; BENCHMARKS.md): the two modes tie in forward+backward up to L=256
+    (associative 0.56-1.28x the sequential time, within this load's noise), from L=512 the
+    associative one is 1.1-1.7x slower; its forward is as fast up to L=32 (one chunk) and
+    1.1-3.0x slower from L=64 (two passes over every chunk), and its XLA fwd+bwd buffers are
+    1.02-2.0x larger (626 vs 314 MiB at L=8192). So CPU stays "sequential". No accelerator was
+    available for this measurement; there the associative mode's forward and reverse gradient
+    scans are log-depth across chunks (what the mode is for), so accelerators default to
+    "associative".
 
     Args:
       backend: a JAX backend name; defaults to ``jax.default_backend()``.
@@ -62,74 +97,239 @@ def _combine(left: tuple[Array, Array], right: tuple[Array, Array]) -> tuple[Arr
     return a_r * a_l, a_r * b_l + b_r
 
 
+class _Variant(NamedTuple):
+    """The per-step pieces of one scan variant, written with leading ``...`` so that they work on
+    single steps (Bt, ...) and on all chunks at once (Bt, nc, ...). Reductions are einsums: on
+    CPU, multiply + sum forms of them made the backward step 1.6x slower."""
+
+    log_decay: Callable[[Array, Array], Array]  # (dt_t, A) -> log a_t, broadcastable to h_t
+    drive: Callable[[Array, Array, Array], Array]  # (x_t, dt_t, B_t) -> b_t
+    readout: Callable[[Array, Array], Array]  # (h_t, C_t) -> <C_t, h_t>
+    # (x_t, dt_t, A, B_t, g_t, a_t, h_{t-1}) -> (dx_t, ddt_t, dA_t, dB_t): the gradients through
+    # a_t and b_t given g_t = dL/dh_t (dA_t summed over the leading axes).
+    grads: Callable[..., tuple[Array, Array, Array, Array]]
+
+
+def _s6_grads(x, dt, A, B, g, a, h_prev):
+    q = g * a * h_prev  # dL/d(log a_t)
+    w = jnp.einsum("...dn,...n->...d", g, B)  # dL/d(dt_t x_t)
+    ddt = jnp.einsum("...dn,dn->...d", q, A) + w * x
+    dA, dB = jnp.einsum("...dn,...d->dn", q, dt), jnp.einsum("...dn,...d->...n", g, dt * x)
+    return w * dt, ddt, dA, dB
+
+
+def _ssd_grads(x, dt, A, B, g, a, h_prev):
+    q = a[..., 0, 0] * jnp.einsum("...hpn,...hpn->...h", g, h_prev)  # dL/d(log a_t), per head
+    w = jnp.einsum("...hpn,...hn->...hp", g, B)
+    ddt = q * A + jnp.einsum("...hp,...hp->...h", w, x)
+    dA = jnp.einsum("...h,...h->h", q, dt)
+    return w * dt[..., None], ddt, dA, jnp.einsum("...hpn,...hp->...hn", g, dt[..., None] * x)
+
+
+# Mamba-1: x, delta (..., D); A (D, N); B, C (..., N); state (..., D, N).
+_S6 = _Variant(
+    lambda dt, A: dt[..., None] * A,
+    lambda x, dt, B: (dt * x)[..., None] * B[..., None, :],
+    lambda h, C: jnp.einsum("...dn,...n->...d", h, C),
+    _s6_grads,
+)
+# Mamba-2: x (..., H, P); dt (..., H); A (H,); B, C (..., H, N) (groups repeated); state
+# (..., H, P, N); one decay per head, (..., H, 1, 1).
+_SSD = _Variant(
+    lambda dt, A: (dt * A)[..., None, None],
+    lambda x, dt, B: (dt[..., None] * x)[..., None] * B[..., None, :],
+    lambda h, C: jnp.einsum("...hpn,...hn->...hp", h, C),
+    _ssd_grads,
+)
+
+
+def _carry_in(decay: Array, local: Array, *, reverse: bool) -> Array:
+    """What enters each chunk from its neighbours, given each chunk's map ``h -> decay*h + local``
+    (axis 1 indexes the chunks): an associative scan of the maps, shifted by one chunk."""
+    _, out = jax.lax.associative_scan(_combine, (decay, local), axis=1, reverse=reverse)
+    zero = jnp.zeros_like(out[:, :1])
+    return jnp.concatenate([out[:, 1:], zero] if reverse else [zero, out[:, :-1]], axis=1)
+
+
+# ----------------------------------------------------------------------------- the core
+# Layout (nc, K, Bt, ...): chunks, steps in a chunk, batch (both modes).
+
+
+def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
+    """Backward of one chunk (K, Bt, ...) given its start state ``h0`` and the carry ``c`` (the
+    gradient entering its last state from later chunks): recompute its states, then run the
+    reverse recurrence with the input gradients of each step fused into its step.
+
+    Returns ``(carry for the previous chunk, (dx, ddt, dA, dB, dC))``.
+    """
+
+    def recompute(h, xs):
+        x, dt, B = xs
+        a = jnp.exp(var.log_decay(dt, A))
+        return a * h + var.drive(x, dt, B), (h, a)
+
+    _, (h_prev, a) = jax.lax.scan(recompute, h0, (x, dt, B))
+
+    def step(carry, xs):
+        c, dA = carry
+        x, dt, B, C, dy, h_prev, a = xs
+        _, read_vjp = jax.vjp(var.readout, a * h_prev + var.drive(x, dt, B), C)
+        u, dC = read_vjp(dy)  # u_t = C_t dy_t, the readout's pull on h_t
+        g = c + u
+        # dL/d(log a_t) = g_t a_t h_{t-1}, formed from h_{t-1} (h_t - b_t would cancel)
+        dx, ddt, dA_t, dB = var.grads(x, dt, A, B, g, a, h_prev)
+        return (a * g, dA + dA_t), (dx, ddt, dB, dC)
+
+    xs = (x, dt, B, C, dy, h_prev, a)
+    (c, dA), (dx, ddt, dB, dC) = jax.lax.scan(step, (c, jnp.zeros_like(A)), xs, reverse=True)
+    return c, (dx, ddt, dA, dB, dC)
+
+
+def _seq_fwd(var, x, dt, A, B, C):
+    # One step computes a_t, b_t, h_t and y_t: on CPU that is several times faster than
+    # vectorising the discretization over a chunk, whose (K, Bt, D, N) tensors leave the cache.
+    def step(h, xs):
+        x, dt, B, C = xs
+        h = jnp.exp(var.log_decay(dt, A)) * h + var.drive(x, dt, B)
+        return h, var.readout(h, C)
+
+    def chunk(h0, xs):
+        h, y = jax.lax.scan(step, h0, xs)
+        return h, (y, h0)
+
+    h0 = jnp.zeros((*x.shape[2:], B.shape[-1]), x.dtype)
+    _, (y, h0s) = jax.lax.scan(chunk, h0, (x, dt, B, C))
+    return y, h0s
+
+
+def _seq_bwd(var, x, dt, A, B, C, h0s, dy):
+    def chunk(carry, xs):
+        c, dA = carry
+        c, (dx, ddt, dA_k, dB, dC) = _chunk_grads(var, *xs[:2], A, *xs[2:5], c, xs[5])
+        return (c, dA + dA_k), (dx, ddt, dB, dC)
+
+    init = (jnp.zeros_like(h0s[0]), jnp.zeros_like(A))
+    (_, dA), (dx, ddt, dB, dC) = jax.lax.scan(chunk, init, (x, dt, B, C, h0s, dy), reverse=True)
+    return dx, ddt, dA, dB, dC
+
+
+def _across(v):
+    # (nc, K, Bt, ...) -> (K, Bt, nc, ...): one scan step covers that step of every chunk
+    return jnp.moveaxis(v, 0, 2)
+
+
+def _assoc_fwd(var, x, dt, A, B, C):
+    x, dt, B, C = (_across(v) for v in (x, dt, B, C))
+    nc = x.shape[2]
+
+    def advance(h, x, dt, B):
+        # a_t, b_t are formed inside the step, so no (K, Bt, nc, H, P, N) tensor appears
+        return jnp.exp(var.log_decay(dt, A)) * h + var.drive(x, dt, B)
+
+    h0 = jnp.zeros((*x.shape[1:], B.shape[-1]), x.dtype)
+    if nc > 1:
+        local, _ = jax.lax.scan(lambda h, xs: (advance(h, *xs), None), h0, (x, dt, B))
+        h0 = _carry_in(jnp.exp(var.log_decay(jnp.sum(dt, 0), A)), local, reverse=False)
+
+    def step(h, xs):
+        h = advance(h, *xs[:3])
+        return h, var.readout(h, xs[3])
+
+    _, y = jax.lax.scan(step, h0, (x, dt, B, C))
+    return jnp.moveaxis(y, 2, 0), jnp.moveaxis(h0, 1, 0)
+
+
+def _assoc_bwd(var, x, dt, A, B, C, h0s, dy):
+    nc = x.shape[0]
+    c_in = jnp.zeros_like(h0s)
+    if nc > 1:
+        # Each chunk's outgoing gradient carry a_1 g_1 with nothing coming in, then (associative
+        # scan, right to left) what comes in from the later chunks.
+        dt_, C_, dy_ = (_across(v) for v in (dt, C, dy))
+
+        def step(c, xs):
+            dt, C, dy = xs
+            u = dy[..., None] * C[..., None, :]  # the readout's pull on h_t (both variants)
+            return jnp.exp(var.log_decay(dt, A)) * (c + u), None
+
+        local, _ = jax.lax.scan(step, jnp.moveaxis(c_in, 0, 1), (dt_, C_, dy_), reverse=True)
+        decay = jnp.exp(var.log_decay(jnp.sum(dt_, 0), A))
+        c_in = jnp.moveaxis(_carry_in(decay, local, reverse=True), 1, 0)
+    # With every chunk's start state and incoming carry known, the chunks are independent.
+    _, (dx, ddt, dA, dB, dC) = jax.lax.map(
+        lambda xs: _chunk_grads(var, *xs[:2], A, *xs[2:]),
+        (x, dt, B, C, h0s, c_in, dy),
+        batch_size=min(nc, _assoc_group()),
+    )
+    return dx, ddt, jnp.sum(dA, 0), dB, dC
+
+
+# ----------------------------------------------------------------------------- custom VJP
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def _core(x, dt, A, B, C, var, mode):
+    return _core_fwd(x, dt, A, B, C, var, mode)[0]
+
+
+def _core_fwd(x, dt, A, B, C, var, mode):
+    y, h0 = (_seq_fwd if mode == "sequential" else _assoc_fwd)(var, x, dt, A, B, C)
+    return y, (x, dt, A, B, C, h0)  # h0: each chunk's start state, (nc, Bt, *state)
+
+
+def _core_bwd(var, mode, res, dy):
+    return (_seq_bwd if mode == "sequential" else _assoc_bwd)(var, *res, dy)
+
+
+_core.defvjp(_core_fwd, _core_bwd)
+
+
 def _linear_scan(
-    discretize: Callable[..., tuple[Array, Array]],
-    readout: Callable[..., Array],
-    state_shape: tuple[int, ...],
-    inputs: tuple[Array, ...],
+    var: _Variant,
+    x: Array,
+    dt: Array,
+    A: Array,
+    B: Array,
+    C: Array,
     *,
     mode: str,
     reverse: bool,
     checkpoint: bool,
 ) -> Array:
-    """Run ``h_t = a_t h_{t-1} + b_t`` and read each state out, in either mode.
+    """``y_t = <C_t, h_t>`` of ``h_t = exp(dt_t A) h_{t-1} + dt_t x_t B_t``, both modes.
 
     Args:
-      discretize: ``(*inputs_t) -> (a_t, b_t)``; written with leading ``...`` so it works on
-        whole sequences (B, L, ...) and on single steps (B, ...).
-      readout: ``(h_t, *inputs_t) -> y_t``, same broadcasting rule.
-      state_shape: shape of one state h_t, (B, ...).
-      inputs: per-time-step arrays, each (B, L, ...), already in the compute dtype.
+      var: the variant (_S6 or _SSD).
+      x, dt, B, C: per-step inputs (Bt, L, ...), shaped as ``var`` wants them; A likewise; all in
+        the compute dtype.
       mode: "associative" or "sequential".
       reverse: scan right to left (h_t depends on t..L-1).
-      checkpoint: recompute the discretization in the backward pass instead of storing it.
+      checkpoint: keep only the inputs for backward and recompute the forward (its per-chunk
+        states) there too.
 
     Returns:
-      The readouts, (B, L, ...).
+      The readouts, (Bt, L, ...).
     """
-    if mode == "associative":
-
-        def core(*xs):
-            a, b = discretize(*xs)
-            _, h = jax.lax.associative_scan(_combine, (a, b), axis=1, reverse=reverse)
-            return readout(h, *xs)
-
-        # The whole discretize+scan+contract is recomputed in backward, so no (B, L, D, N)
-        # residual is stored (axlearn's policy).
-        return (jax.checkpoint(core) if checkpoint else core)(*inputs)
-
-    if mode == "sequential":
-
-        def step(h, xs_t):
-            a, b = discretize(*xs_t)
-            h = a * h + b
-            return h, readout(h, *xs_t)
-
-        # Checkpointing the step keeps only the per-step carry h for backward, not the
-        # step's (B, D, N) intermediates.
-        # (prevent_cse=False is the documented setting inside scan.)
-        step = jax.checkpoint(step, prevent_cse=False) if checkpoint else step
-        h0 = jnp.zeros(state_shape, inputs[0].dtype)
-        time_major = tuple(jnp.moveaxis(v, 1, 0) for v in inputs)
-        _, ys = jax.lax.scan(step, h0, time_major, reverse=reverse)
-        return jnp.moveaxis(ys, 0, 1)
-
-    raise ValueError(f"unknown scan mode {mode!r}; expected one of {SCAN_MODES}")
+    if mode not in SCAN_MODES:
+        raise ValueError(f"unknown scan mode {mode!r}; expected one of {SCAN_MODES}")
+    batch, length = x.shape[:2]
+    inputs = (x, dt, B, C)
+    if reverse:
+        inputs = tuple(jnp.flip(v, 1) for v in inputs)
+    nc = -(-length // _CHUNK)
+    k = -(-length // nc)  # <= _CHUNK, and under nc padded steps
+    # Padded steps have dt = 0 (decay 1, input 0) and C = 0: state and outputs untouched.
+    pad = nc * k - length
+    inputs = tuple(jnp.pad(v, [(0, 0), (0, pad)] + [(0, 0)] * (v.ndim - 2)) for v in inputs)
+    x, dt, B, C = (jnp.moveaxis(v.reshape(batch, nc, k, *v.shape[2:]), 0, 2) for v in inputs)
+    core = lambda *a: _core(*a, var, mode)  # noqa: E731
+    if checkpoint:
+        core = jax.checkpoint(core)
+    y = jnp.moveaxis(core(x, dt, A, B, C), 2, 0).reshape(batch, nc * k, *x.shape[3:])[:, :length]
+    return jnp.flip(y, 1) if reverse else y
 
 
 # ----------------------------------------------------------------------------- Mamba-1
-
-
-def _s6_discretize(x, delta, B, A):
-    # x, delta (..., D); B (..., N); A (D, N) -> a, b (..., D, N)
-    a = jnp.exp(delta[..., None] * A)
-    b = (delta * x)[..., None] * B[..., None, :]
-    return a, b
-
-
-def _s6_readout(h, x, delta, B, C):
-    del x, delta, B
-    return jnp.einsum("...dn,...n->...d", h, C)
 
 
 def selective_scan(
@@ -156,7 +356,9 @@ def selective_scan(
       D: skip connection, (D,).
       mode: "associative" | "sequential" | None (``default_scan_mode()``).
       reverse: run right to left.
-      checkpoint: rematerialise the discretized (B, L, D, N) tensors in backward.
+      checkpoint: keep only the inputs for backward and recompute the forward there too (the
+        backward always recomputes the states inside a chunk; this also drops the per-chunk
+        start states, (B, L/K, D, N)).
       mask: optional (B, L) bool; False steps leave the state unchanged (their outputs still
         read the carried state: y_t = <C_t, h_{t-1}> + D x_t).
 
@@ -168,16 +370,7 @@ def selective_scan(
     x_, delta, A, B, C, D = (v.astype(cdt) for v in (x, delta, A, B, C, D))
     if mask is not None:
         delta = jnp.where(mask[..., None], delta, 0.0)  # before exp: decay 1, input 0
-    batch, _, d = x_.shape
-    y = _linear_scan(
-        lambda x_t, dt_t, b_t, c_t: _s6_discretize(x_t, dt_t, b_t, A),
-        _s6_readout,
-        (batch, d, A.shape[-1]),
-        (x_, delta, B, C),
-        mode=mode,
-        reverse=reverse,
-        checkpoint=checkpoint,
-    )
+    y = _linear_scan(_S6, x_, delta, A, B, C, mode=mode, reverse=reverse, checkpoint=checkpoint)
     return (y + D * x_).astype(x.dtype)
 
 
@@ -198,9 +391,8 @@ def selective_scan_step(
     """
     cdt = _compute_dtype(h, x, delta, A, B, C, D)
     x_, delta, A, B, C, D, h = (v.astype(cdt) for v in (x, delta, A, B, C, D, h))
-    a, b = _s6_discretize(x_, delta, B, A)
-    h = a * h + b
-    y = _s6_readout(h, x_, delta, B, C) + D * x_
+    h = jnp.exp(_S6.log_decay(delta, A)) * h + _S6.drive(x_, delta, B)
+    y = _S6.readout(h, C) + D * x_
     return y.astype(x.dtype), h
 
 
@@ -213,18 +405,6 @@ def _repeat_groups(v: Array, nheads: int) -> Array:
     if nheads % groups:
         raise ValueError(f"ngroups={groups} must divide nheads={nheads}")
     return jnp.repeat(v, nheads // groups, axis=-2)
-
-
-def _ssd_discretize(x, dt, B, A):
-    # x (..., H, P); dt (..., H); B (..., H, N); A (H,) -> a (..., H, 1, 1), b (..., H, P, N)
-    a = jnp.exp(dt * A)[..., None, None]
-    b = (dt[..., None] * x)[..., None] * B[..., None, :]
-    return a, b
-
-
-def _ssd_readout(h, x, dt, B, C):
-    del x, dt, B
-    return jnp.einsum("...hpn,...hn->...hp", h, C)
 
 
 def selective_scan_ssd(
@@ -243,8 +423,8 @@ def selective_scan_ssd(
     """Mamba-2 scan: one scalar decay per head, state (P, N) per head, B/C shared per group.
 
     Evaluated as a plain linear recurrence (not the chunked SSD matmul form), which is exact and
-    the cheaper choice at MambaPlace lengths (L <= ~128). In associative mode the decay leaf is
-    (B, L, H, 1, 1) next to the (B, L, H, P, N) input leaf.
+    the cheaper choice at MambaPlace lengths (L <= ~128), with the same chunked core and custom
+    VJP as :func:`selective_scan`; the decay is one exp per head and step, (B, H, 1, 1).
 
     Args:
       x: inputs, (B, L, H, P).
@@ -260,19 +440,11 @@ def selective_scan_ssd(
     mode = mode or default_scan_mode()
     cdt = _compute_dtype(x, dt, A, B, C, D)
     x_, dt, A, B, C, D = (v.astype(cdt) for v in (x, dt, A, B, C, D))
-    batch, _, nheads, headdim = x_.shape
+    nheads = x_.shape[2]
     B, C = _repeat_groups(B, nheads), _repeat_groups(C, nheads)
     if mask is not None:
         dt = jnp.where(mask[..., None], dt, 0.0)
-    y = _linear_scan(
-        lambda x_t, dt_t, b_t, c_t: _ssd_discretize(x_t, dt_t, b_t, A),
-        _ssd_readout,
-        (batch, nheads, headdim, B.shape[-1]),
-        (x_, dt, B, C),
-        mode=mode,
-        reverse=reverse,
-        checkpoint=checkpoint,
-    )
+    y = _linear_scan(_SSD, x_, dt, A, B, C, mode=mode, reverse=reverse, checkpoint=checkpoint)
     return (y + D[:, None] * x_).astype(x.dtype)
 
 
@@ -294,7 +466,6 @@ def selective_scan_ssd_step(
     cdt = _compute_dtype(h, x, dt, A, B, C, D)
     x_, dt, A, B, C, D, h = (v.astype(cdt) for v in (x, dt, A, B, C, D, h))
     B, C = _repeat_groups(B, x_.shape[-2]), _repeat_groups(C, x_.shape[-2])
-    a, b = _ssd_discretize(x_, dt, B, A)
-    h = a * h + b
-    y = _ssd_readout(h, x_, dt, B, C) + D[:, None] * x_
+    h = jnp.exp(_SSD.log_decay(dt, A)) * h + _SSD.drive(x_, dt, B)
+    y = _SSD.readout(h, C) + D[:, None] * x_
     return y.astype(x.dtype), h
