@@ -1,12 +1,18 @@
-"""Text2Loc coarse and fine models vs an independent pure-torch re-statement of the reference.
+"""The models vs PyTorch re-statements (``benchmarks/torch_models.py``).
 
-The torch side below restates Text2Loc's ``CellRetrievalNetwork`` / ``CrossMatch`` forward
-(docs/reference.md, B.1, B.2, B.4, B.5) with torch.nn layers, sequence-first as the originals, from the
-cached T5 features on (T5 itself is not part of the checkpoints). Its state_dict is loaded into our
-models through ``mambaplace_jax.convert`` with the family's rename / ignore tables, strictly.
-PointNet++ follows the CUDA rules (first 32 radius neighbours in index order, the PointConv
-self-loop quirk) with FPS starting at point 0; point counts are small to keep it fast.
-Eval mode, reference_quirks=True, fp32, tolerance 1e-4 (composite modules).
+1. Text2Loc coarse and fine vs an independent pure-torch re-statement of the reference
+   (``Coarse`` / ``Fine`` there): Text2Loc's ``CellRetrievalNetwork`` / ``CrossMatch`` forward
+   (docs/reference.md, B.1, B.2, B.4, B.5) with torch.nn layers, sequence-first as the originals,
+   from the cached T5 features on (T5 itself is not part of the checkpoints). Its state_dict is
+   loaded into our models through ``mambaplace_jax.convert`` with the family's rename / ignore
+   tables, strictly. PointNet++ follows the CUDA rules (first 32 radius neighbours in index order,
+   the PointConv self-loop quirk) with FPS starting at point 0; point counts are small to keep it
+   fast. Eval mode, reference_quirks=True, fp32, tolerance 1e-4 (composite modules).
+2. Every family (text2loc, mambaplace, mambaplace_release) and stage vs the dense torch models the
+   train-step benchmark times (``torch_model``: torch.nn transformer layers, mambapy Mamba-1, HF
+   Mamba2Mixer, batched PointNet++), loaded the same way: eval-mode outputs, and train-mode loss,
+   gradients and BatchNorm statistics with dropout 0 (so the benchmark provably times the same
+   math). reference_quirks=False (the training default), fp32, 1e-4.
 """
 
 import numpy as np
@@ -19,205 +25,20 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from flax import nnx  # noqa: E402
 
+from benchmarks import torch_models as tm  # noqa: E402
+from benchmarks.torch_models import Coarse, Fine, randomize  # noqa: E402
 from mambaplace_jax.config import base_config  # noqa: E402
-from mambaplace_jax.convert import load_torch_state  # noqa: E402
+from mambaplace_jax.convert import load_torch_state, torch_param_table  # noqa: E402
 from mambaplace_jax.models import ModelConfig, build_model, conversion_kwargs  # noqa: E402
 
 pytestmark = pytest.mark.torch
 
 QUIRKS = True
 W, D, HEADS, P = 32, 32, 4, 8  # T5 width, embed dim, heads, points per object
-NUM_MEAN, NUM_STD = 1826.6844940968194, 2516.8905096993817
-
-
-# ----------------------------------------------------------------------------- torch reference
-
-
-def get_mlp(channels, final_relu=True):
-    blocks = []
-    for i in range(1, len(channels)):
-        layers = [nn.Linear(channels[i - 1], channels[i]), nn.BatchNorm1d(channels[i])]
-        if final_relu or i < len(channels) - 1:
-            layers.append(nn.ReLU())
-        blocks.append(nn.Sequential(*layers))
-    return nn.Sequential(*blocks)
-
-
-class SA(nn.Module):
-    def __init__(self, ratio, r, channels):
-        super().__init__()
-        self.ratio, self.r = ratio, r
-        self.point_conv = nn.Module()
-        self.point_conv.local_nn = get_mlp(channels)
-
-
-class GA(nn.Module):
-    def __init__(self, channels):
-        super().__init__()
-        self.mlp = get_mlp(channels)
-
-
-def sqd(a, b):
-    d = a - b
-    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
-
-
-class PointNet2(nn.Module):
-    """models/pointcloud/pointnet2.py with PyG 1.7.2 / torch-cluster CUDA semantics, FPS start 0."""
-
-    def __init__(self):
-        super().__init__()
-        self.sa1 = SA(0.5, 0.2, [6, 32, 64])
-        self.sa2 = SA(0.5, 0.3, [67, 128, 128])
-        self.sa3 = SA(0.5, 0.4, [131, 256, 256])
-        self.ga = GA([259, 512, 1024])
-        self.lin1, self.lin2 = nn.Linear(1024, 512), nn.Linear(512, 256)
-        self.class_classifier, self.color_classifier = nn.Linear(256, 22), nn.Linear(256, 8)
-
-    def forward(self, xyz, rgb):  # one PyG batch = the objects of one cell: (O, P, 3)
-        n_obj, p, _ = xyz.shape
-        pos, x = xyz.reshape(-1, 3), rgb.reshape(-1, 3)
-        batch = torch.arange(n_obj).repeat_interleave(p)
-        for sa in (self.sa1, self.sa2, self.sa3):
-            subset = []
-            for o in range(n_obj):  # fps(pos, batch, 0.5), per object
-                members = (batch == o).nonzero().squeeze(1)
-                q = pos[members]
-                dist = torch.full((len(members),), float("inf"))
-                out = [0]
-                for _ in range(int(np.ceil(len(members) * sa.ratio)) - 1):
-                    dist = torch.minimum(dist, sqd(q, q[out[-1]]))
-                    out.append(int(torch.argmax(dist)))
-                subset.append(members[out])
-            subset = torch.cat(subset)
-            pos_y, batch_y = pos[subset], batch[subset]
-            src, tgt = [], []
-            for qi in range(len(subset)):  # radius: first 32 in index order with d < r^2
-                cand = (batch == batch_y[qi]).nonzero().squeeze(1)
-                nb = cand[sqd(pos[cand], pos_y[qi]) < sa.r * sa.r][:32]
-                src += nb.tolist()
-                tgt += [qi] * len(nb)
-            src, tgt = torch.tensor(src), torch.tensor(tgt)
-            keep = src != tgt  # PointNetConv: remove_self_loops, add_self_loops(#targets)
-            loops = torch.arange(len(subset))
-            src, tgt = torch.cat([src[keep], loops]), torch.cat([tgt[keep], loops])
-            msg = sa.point_conv.local_nn(torch.cat([x[src], pos[src] - pos_y[tgt]], dim=1))
-            agg = torch.full((len(subset), msg.shape[1]), float("-inf"))
-            x = agg.scatter_reduce(0, tgt[:, None].expand_as(msg), msg, reduce="amax")
-            pos, batch = pos_y, batch_y
-        h = self.ga.mlp(torch.cat([x, pos], dim=1))
-        f0 = torch.stack([h[batch == o].max(0).values for o in range(n_obj)])
-        return torch.relu(self.lin2(torch.relu(self.lin1(f0))))  # features2
-
-
-class ObjectEncoder(nn.Module):
-    def __init__(self, d):
-        super().__init__()
-        self.class_embedding = nn.Embedding(23, d, padding_idx=0)  # unused, in the checkpoints
-        self.color_embedding = nn.Embedding(8, d, padding_idx=0)
-        self.pos_encoder = get_mlp([3, 64, d])
-        self.color_encoder = get_mlp([3, 64, d])
-        self.num_encoder = get_mlp([1, 64, d])
-        self.pointnet = PointNet2()
-        self.mlp_pointnet = get_mlp([256, d])
-        self.mlp_merge = get_mlp([4 * d, d])
-
-    def forward(self, cells):
-        """cells: list of dicts (xyz, rgb (O, P, 3), color, center (O, 3), num (O,)) -> (sum O, d)."""
-        cat = lambda k: torch.cat([c[k] for c in cells])
-        f = self.mlp_pointnet(torch.cat([self.pointnet(c["xyz"], c["rgb"]) for c in cells]))
-        embs = [f, self.color_encoder(cat("color")), self.pos_encoder(cat("center")),
-                self.num_encoder((cat("num")[:, None] - NUM_MEAN) / NUM_STD)]
-        return self.mlp_merge(torch.cat([nn.functional.normalize(e, dim=-1) for e in embs], dim=-1))
-
-
-class LanguageEncoder(nn.Module):
-    """From T5 last_hidden_state (B*6, L, W) on (steps 4-7 of docs/reference.md, B.2)."""
-
-    def __init__(self, d, is_fine):
-        super().__init__()
-        self.is_fine = is_fine
-        self.intra_module = nn.ModuleList([nn.TransformerEncoderLayer(W, HEADS, dim_feedforward=4 * W)])
-        self.inter_mlp = get_mlp([W, d], final_relu=False)
-        if not is_fine:
-            self.inter_module = nn.ModuleList([nn.TransformerEncoderLayer(d, HEADS, dim_feedforward=4 * d)])
-
-    def forward(self, t5, batch_size):
-        x = t5.permute(1, 0, 2)
-        for layer in self.intra_module:
-            x = layer(x)
-        x = x.permute(1, 0, 2).max(dim=1)[0]
-        x = self.inter_mlp(x).view(batch_size, 6, -1)
-        if self.is_fine:
-            return x
-        x = x.permute(1, 0, 2)
-        for layer in self.inter_module:
-            x = x + layer(x)
-        return x.max(dim=0)[0]
-
-
-class Coarse(nn.Module):
-    def __init__(self, d):
-        super().__init__()
-        self.object_encoder = ObjectEncoder(d)
-        self.obj_inter_module = nn.ModuleList(
-            [nn.TransformerEncoderLayer(d, HEADS, dim_feedforward=2 * d) for _ in range(2)])
-        self.language_encoder = LanguageEncoder(d, is_fine=False)
-
-    def encode_text(self, t5, b):
-        return nn.functional.normalize(self.language_encoder(t5, b))
-
-    def encode_objects(self, cells):
-        emb = nn.functional.normalize(self.object_encoder(cells), dim=-1)
-        x = torch.zeros(len(cells), 28, emb.shape[-1])
-        start = 0
-        for i, c in enumerate(cells):
-            n = len(c["num"])
-            x[i, : min(n, 28)] = emb[start : start + min(n, 28)]
-            start += n
-        x = x.permute(1, 0, 2)
-        for layer in self.obj_inter_module:
-            x = layer(x)
-        return nn.functional.normalize(x.max(dim=0)[0])
-
-
-class Fine(nn.Module):
-    def __init__(self, d):
-        super().__init__()
-        self.object_encoder = ObjectEncoder(d)
-        self.language_encoder = LanguageEncoder(d, is_fine=True)
-        self.mlp_offsets = nn.Sequential(nn.Linear(d, d // 2), nn.ReLU(), nn.Linear(d // 2, 2))
-        dec = lambda: nn.TransformerDecoderLayer(d_model=d, nhead=HEADS, dim_feedforward=4 * d)
-        self.cross_hints = nn.ModuleList([dec() for _ in range(2)])
-        self.cross_objects = nn.ModuleList([dec() for _ in range(2)])
-
-    def forward(self, cells, t5):
-        b, m = len(cells), len(cells[0]["num"])
-        h = self.language_encoder(t5, b)
-        o = nn.functional.normalize(self.object_encoder(cells).reshape(b, m, -1), dim=-1)
-        desc0, desc1 = o.transpose(0, 1), h.transpose(0, 1)
-        for i in range(2):
-            desc0 = self.cross_objects[i](desc0, desc1)
-            desc1 = self.cross_hints[i](desc1, desc0)
-        return self.mlp_offsets(desc1.max(dim=0)[0])
+assert (W, HEADS) == (tm.W, tm.HEADS)
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def randomize(module, seed):
-    """Non-trivial weights, BatchNorm affine parameters and running statistics; eval mode."""
-    g = torch.Generator().manual_seed(seed)
-    for m in module.modules():
-        if isinstance(m, nn.BatchNorm1d):
-            c = m.num_features
-            m.weight.data = torch.rand(c, generator=g) + 0.5
-            m.bias.data = torch.randn(c, generator=g) * 0.1
-            m.running_mean.data = torch.randn(c, generator=g) * 0.2
-            m.running_var.data = torch.rand(c, generator=g) * 1.5 + 0.5
-        if isinstance(m, nn.MultiheadAttention):
-            m.in_proj_bias.data = torch.randn_like(m.in_proj_bias) * 0.1
-    return module.eval()
 
 
 def jax_model(stage):
@@ -311,3 +132,122 @@ def test_text2loc_fine_matches_torch_reference():
     with torch.no_grad():
         want = ref(torch_cells(cells), torch.tensor(t5)).numpy()
     np.testing.assert_allclose(run(model, "__call__", batch), want, rtol=1e-4, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- dense torch models
+
+FAMILIES = ("text2loc", "mambaplace", "mambaplace_release")
+VOCAB = 40
+DENSE_P = 16  # points per object (PointNet++ stages: 16 -> 8 -> 4 -> 2)
+
+
+def dense_cfg(family, *, class_embed=False, backbone="embedding", dropout=0.1, fps_random_start=True):
+    m = base_config(family, "tiny").model
+    m.class_embed, m.text.backbone, m.dropout = class_embed, backbone, dropout
+    m.fps_random_start = fps_random_start
+    return ModelConfig.from_config(m, vocab_size=VOCAB)
+
+
+def dense_pair(cfg, stage, seed):
+    """(torch model, our model with its weights loaded strictly through convert)."""
+    torch.manual_seed(seed)
+    ref = randomize(tm.torch_model(cfg, stage), seed)
+    g = torch.Generator().manual_seed(seed + 100)
+    with torch.no_grad():  # move every weight off its init (Mamba A_log / D / dt included)
+        for p in ref.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    model = build_model(cfg, stage, rngs=nnx.Rngs(0))
+    load_torch_state(model, tm.state_dict_numpy(ref), **conversion_kwargs(cfg, stage))  # strict
+    return ref, model
+
+
+def jax_batch(batch):
+    return {k: jnp.asarray(v) for k, v in batch.items()}
+
+
+@pytest.mark.parametrize("stage", ["coarse", "fine"])
+@pytest.mark.parametrize("family", FAMILIES)
+def test_dense_torch_model_matches_ours_eval(family, stage):
+    cfg = dense_cfg(family)
+    ref, model = dense_pair(cfg, stage, seed=11)
+    batch = tm.random_batch(cfg, stage, 3, num_points=DENSE_P, seed=12, invalid_last=True)
+    tb = tm.to_torch_batch(batch)
+    with torch.no_grad():
+        want = ref(tb)
+    want = want if isinstance(want, tuple) else (want,)
+    got = run(model, "__call__", jax_batch(batch))
+    got = got if isinstance(got, tuple) else (got,)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w.numpy(), rtol=1e-4, atol=1e-4)
+
+
+def test_dense_torch_model_matches_ours_t5_features():
+    cfg = dense_cfg("text2loc", class_embed=True, backbone="t5")
+    ref, model = dense_pair(cfg, "coarse", seed=13)
+    batch = tm.random_batch(cfg, "coarse", 3, num_points=4, t5_len=7, seed=14)
+    with torch.no_grad():
+        want = ref(tm.to_torch_batch(batch))
+    got = run(model, "__call__", jax_batch(batch))
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w.numpy(), rtol=1e-4, atol=1e-4)
+
+
+def _train_loss_and_grads(cfg, stage, ref, model, batch):
+    """Loss, grads and BatchNorm statistics after one train-mode forward, torch and ours."""
+    from mambaplace_jax.models import merge, split_model
+    from mambaplace_jax.train import losses
+
+    tb = tm.to_torch_batch(batch)
+    ref.train()
+    ref.zero_grad()
+    if stage == "coarse":
+        loss_t = tm.coarse_loss(*ref(tb), tb["valid"], 0.1)
+    else:
+        loss_t = tm.fine_loss(ref(tb), tb["pose_xy"], tb["valid"], 5.0)
+    loss_t.backward()
+    grads_t = {k: p.grad.numpy() for k, p in ref.named_parameters() if p.grad is not None}
+    stats_t = {k: v.numpy() for k, v in ref.state_dict().items() if k.endswith("running_var")}
+
+    graphdef, params, rest = split_model(model)
+    jb = jax_batch(batch)
+
+    def loss_fn(params):
+        m = merge(graphdef, params, rest)
+        if stage == "coarse":
+            text, cells = m(jb, train=True, rng=jax.random.key(0))
+            loss = losses.contrastive_loss(text, cells, jb["valid"], 0.1)
+        else:
+            loss = losses.offset_loss(m(jb, train=True, rng=jax.random.key(0)), jb["pose_xy"], jb["valid"], 5.0)
+        return loss, nnx.state(m, nnx.Not(nnx.Param))
+
+    (loss, new_rest), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(params)
+    return (float(loss_t), grads_t, stats_t), (float(loss), grads, new_rest)
+
+
+def _lookup(tree, path):
+    for a in path:
+        tree = tree[a]
+    return np.asarray(tree[...])
+
+
+@pytest.mark.parametrize("stage", ["coarse", "fine"])
+@pytest.mark.parametrize("family", FAMILIES)
+def test_dense_torch_model_matches_ours_train(family, stage):
+    """Train mode, dropout 0, FPS from point 0: the loss, every gradient and every BatchNorm
+    running variance after the step agree (class features from PointNet++ in the coarse stage,
+    from the label embedding in the fine stage, to keep the test short)."""
+    cfg = dense_cfg(family, class_embed=stage == "fine", dropout=0.0, fps_random_start=False)
+    ref, model = dense_pair(cfg, stage, seed=21)
+    table = torch_param_table(model)
+    batch = tm.random_batch(cfg, stage, 4, num_points=DENSE_P, seed=22, invalid_last=True)
+    (loss_t, grads_t, stats_t), (loss, grads, rest) = _train_loss_and_grads(cfg, stage, ref, model, batch)
+    np.testing.assert_allclose(loss, loss_t, rtol=1e-4, atol=1e-4)
+    assert grads_t
+    for name, g in grads_t.items():
+        path, transform = table[name]
+        want = transform(g) if transform is not None else g
+        np.testing.assert_allclose(_lookup(grads, path), want, rtol=1e-4, atol=1e-4, err_msg=name)
+    assert stats_t
+    for name, v in stats_t.items():
+        path, _ = table[name]
+        np.testing.assert_allclose(_lookup(rest, path), v, rtol=1e-4, atol=1e-4, err_msg=name)
