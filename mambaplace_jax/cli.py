@@ -48,6 +48,8 @@ def build_parser() -> ArgumentParser:
     s.add_argument("--split", choices=["val", "test"], default="val")
     s.add_argument("--data", default=None, help="dataset directory (default: the training data)")
     s.add_argument("--json", action="store_true")
+    s.add_argument("--rankings", default=None, metavar="OUT.jsonl",
+                   help="write each query's top-k cells and scores, one JSON line per query")
     s.set_defaults(run=_call("mambaplace_jax.eval.evaluate:cli_evaluate"))
 
     s = sub.add_parser("localize", help="localize a free-text description on a map")
@@ -59,8 +61,19 @@ def build_parser() -> ArgumentParser:
     s.add_argument("--split", choices=["train", "val", "test"], default="test")
     s.add_argument("--top-k", type=int, default=5)
     s.add_argument("--plot", default=None, help="write a PNG of the top cells (a .png path)")
+    s.add_argument("--index", default=None,
+                   help="the map's cell index file (default: under the work dir)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(run=_call("mambaplace_jax.eval.localize:cli_localize"))
+
+    s = sub.add_parser("index", help="build the cell index of a map ahead of localize")
+    s.add_argument("--workdir", required=True)
+    s.add_argument("--map", required=True, help="dataset directory whose cells form the map")
+    s.add_argument("--split", choices=["train", "val", "test"], default="test")
+    s.add_argument("--index", default=None,
+                   help="where to write it (default: W/index/<map>-<split>-<hash>.npz)")
+    s.add_argument("--rebuild", action="store_true", help="rebuild it even when up to date")
+    s.set_defaults(run=_call("mambaplace_jax.eval.localize:cli_index"))
 
     s = sub.add_parser("convert-text2loc", help="import Text2Loc PyTorch checkpoints")
     s.add_argument("coarse")

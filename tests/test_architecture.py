@@ -28,6 +28,7 @@ RANKS = {
     "eval": 5,
     "train": 6, "convert": 6,
     "cli": 7, "train.py": 7,
+    "__init__": 8,  # the package's public names (``Localizer``), imported lazily by name
 }
 
 
@@ -70,7 +71,8 @@ def _imports(path: Path) -> list[tuple[int, str]]:
                 out += [(node.lineno, f"{name}.{a.name}" if name == "mambaplace_jax" else name)
                         for a in node.names]
         elif isinstance(node, ast.Constant) and isinstance(node.value, str):
-            m = re.fullmatch(r"(mambaplace_jax(?:\.\w+)+):\w+", node.value)
+            # "mambaplace_jax.x.y" or "mambaplace_jax.x.y:function": importlib by name
+            m = re.fullmatch(r"(mambaplace_jax(?:\.\w+)+)(?::\w+)?", node.value)
             if m:
                 out.append((node.lineno, m.group(1)))
     return out
@@ -82,7 +84,6 @@ def _sources() -> list[Path]:
 
 def test_every_unit_has_a_rank():
     units = {_unit(_module_name(p)) for p in _sources() if p.name != "train.py"}
-    units.discard("__init__")
     assert units <= set(RANKS), f"give these units a rank: {sorted(units - set(RANKS))}"
 
 
@@ -93,7 +94,7 @@ def test_imports_flow_one_way():
         mine = "train.py" if me == "train.py" else _unit(me)
         for line, target in _imports(path):
             theirs = _unit(target)
-            if theirs in ("__init__", mine):
+            if theirs == mine:
                 continue
             if RANKS[theirs] >= RANKS[mine]:
                 bad.append(f"{path.relative_to(REPO)}:{line} ({mine}, rank {RANKS[mine]}) "
@@ -139,11 +140,13 @@ def test_readme_layout_lists_the_units_in_rank_order():
     layout = layout[:layout.index("```", layout.index("```") + 3)]
     found = {}
     for unit in RANKS:
+        if unit == "__init__":
+            continue
         name = unit if unit == "train.py" else unit + ("/" if (PACKAGE / unit).is_dir() else ".py")
         m = re.search(rf"^\s*{re.escape(name)}\s", layout, re.M)
         assert m, f"README's Layout section does not list {name}"
         found[unit] = m.start()
-    by_position = sorted(RANKS, key=found.get)
+    by_position = sorted(found, key=found.get)
     assert [RANKS[u] for u in by_position] == sorted((RANKS[u] for u in by_position),
                                                      reverse=True), \
         f"README's Layout lists the units out of rank order (highest first): {by_position}"

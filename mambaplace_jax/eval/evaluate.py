@@ -14,12 +14,29 @@ and ``W/tsne_<split>.png``; progress and file names go to stderr with ``--json``
 are printed before the plots are written: a plot that cannot be written (a read-only work dir,
 a full disk) is a one-line warning on stderr and the exit code stays 0. A checkpoint whose
 outputs are not finite is a one-line error naming it (``guards.check_finite``).
+
+``--rankings OUT.jsonl`` also writes one JSON object per query (in pose order), after the
+results are printed and before the plots, so other metrics can be computed from them::
+
+    {"pose_index": i, "scene": name, "true_cell_id": id, "true_xy": [x, y],
+     "cell_ids": [K ids, best first], "scores": [K scores],
+     "xy": [[x, y], ...]}
+
+K = min(max(eval.top_k), cells); ``cell_ids`` / ``scores`` are the coarse ranking the recalls
+are computed from (``retrieval_recall[k]`` = the fraction of rows whose ``true_cell_id`` is
+among the first k ``cell_ids``); ``xy`` (world metres, the fine model's position in each
+candidate) only with a fine checkpoint. The file is written under a temporary name and renamed
+into place; the path is checked before anything runs.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
+import tempfile
+from pathlib import Path
+
 
 from mambaplace_jax.errors import UserError, user_message, warn
 from mambaplace_jax.eval import pipeline, plots
@@ -73,6 +90,58 @@ def write_plots(res: pipeline.EvalResult, workdir, *, seed: int = 0, on_error=No
     return written
 
 
+def ranking_rows(res: pipeline.EvalResult, data) -> list[dict]:
+    """The ``--rankings`` rows (module docstring) of an evaluation of ``data``."""
+    rows = []
+    for q in range(res.num_queries):
+        top = res.top[q]
+        scores = res.cell_emb[top] @ res.text_emb[q]
+        row = {"pose_index": q, "scene": data.scene_names[int(data.pose_scene[q])],
+               "true_cell_id": str(data.cell_id[int(data.pose_cell[q])]),
+               "true_xy": [float(v) for v in data.pose_w[q, :2]],
+               "cell_ids": [str(data.cell_id[c]) for c in top],
+               "scores": [float(s) for s in scores]}
+        if res.pred_w is not None:
+            row["xy"] = [[float(x), float(y)] for x, y in res.pred_w[q]]
+        rows.append(row)
+    return rows
+
+
+def check_rankings_path(path: str) -> Path:
+    """An explicit ``--rankings`` path: a file name in an existing folder."""
+    p = Path(path)
+    if p.is_dir():
+        raise UserError(f"--rankings {path} is a folder; give a file name such as rankings.jsonl")
+    parent = p.absolute().parent
+    if not parent.is_dir():
+        what = "is a file" if parent.exists() else "does not exist"
+        raise UserError(f"--rankings {path}: the folder {parent} {what}; create it or choose "
+                        "another --rankings")
+    return p
+
+
+def write_jsonl(path: Path, rows: list[dict]) -> None:
+    """``rows`` as JSON lines, atomically (temporary file in the same folder, ``os.replace``)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.absolute().parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            for row in rows:
+                f.write(json.dumps(row, allow_nan=False) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
 def cli_evaluate(args) -> int:
     from mambaplace_jax.data import store
     from mambaplace_jax.data.split_view import SplitData
@@ -80,6 +149,8 @@ def cli_evaluate(args) -> int:
     def log(msg):
         print(msg, file=sys.stderr if args.json else sys.stdout, flush=True)
 
+    rankings = getattr(args, "rankings", None)
+    rankings = check_rankings_path(rankings) if rankings else None
     wd = load_workdir(args.workdir)
     config = wd.config
     root = data_dir(config, args.data, log=log)
@@ -100,6 +171,14 @@ def cli_evaluate(args) -> int:
         print(json.dumps(res.to_json(), allow_nan=False), flush=True)
     else:
         print(format_tables(res, wd.family), flush=True)
+    if rankings is not None:
+        try:
+            write_jsonl(rankings, ranking_rows(res, data))
+        except (OSError, MemoryError) as e:
+            reason = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
+            raise UserError(f"--rankings {rankings}: could not write it ({reason}); the results "
+                            "above are complete") from None
+        log(f"wrote {rankings} ({res.num_queries} rows)")
 
     failed = {}  # reason -> paths
 

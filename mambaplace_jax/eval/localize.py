@@ -7,8 +7,11 @@ they are repeated cyclically (h1 h2 h3 -> h1 h2 h3 h1 h2 h3). Both cases print a
 stderr, as do words outside the training vocabulary (they become ``<unk>``). With the ``t5``
 backbone the sentences are encoded through the frozen-T5 feature cache.
 
-The map is the ``--split`` cells of the dataset ``--map`` (all its scenes pooled). The coarse
-model ranks them; with a fine checkpoint the fine model then regresses the position in each of
+The map is the ``--split`` cells of the dataset ``--map`` (all its scenes pooled). Their coarse
+embeddings are kept in an index file under the work dir (``--index PATH`` for another place;
+``eval.index``), built on first use (or ahead of time by ``mambaplace index``) and rebuilt when
+the coarse checkpoint or the map's manifest changes. The coarse model ranks the cells (a
+blockwise top-k over the index, ties to the lower cell index); with a fine checkpoint the fine model then regresses the position in each of
 the top K cells (objects in stored order, as at evaluation; the K candidates form one batch in
 rank order, like the reference ``run_fine``). Without a fine checkpoint the position is the cell
 centre, and the output says so.
@@ -24,23 +27,31 @@ The text is the positional argument, ``-`` to read it from stdin, or ``--file PA
 of the two; at most ``MAX_QUERY_BYTES``, UTF-8). ``--plot P.png`` writes the figure after the
 results are printed (a failure to write it is then a one-line error, exit code 2). Non-finite
 model outputs are a one-line error naming the checkpoint, never ``NaN`` in the JSON.
+
+The Python API is ``Localizer`` (``from mambaplace_jax import Localizer``): ``from_workdir``,
+``index`` and ``localize`` / ``localize_many``, which return the ``--json`` object.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import sys
+from pathlib import Path
+from typing import Callable, Optional
+
 import numpy as np
 
 from mambaplace_jax import config_keys
 from mambaplace_jax.data import batching, text
 from mambaplace_jax.data import scene as sm
 from mambaplace_jax.data.split_view import SplitData
-from mambaplace_jax.eval import embed, guards, metrics, plots
+from mambaplace_jax.eval import embed, guards, plots
+from mambaplace_jax.eval import index as cell_index
 from mambaplace_jax.eval.pipeline import cells_to_world
 from mambaplace_jax.eval.workdir import StageModel, load_workdir
-from mambaplace_jax.errors import UserError
+from mambaplace_jax.errors import UserError, one_line
 from mambaplace_jax.parallel import data_mesh
 from mambaplace_jax.workdir import t5_cache
 
@@ -123,38 +134,243 @@ def fine_positions(fine: StageModel, data: SplitData, tokenizer, hints: list[str
     return fine.encoder(mesh).fine(batch, mesh)
 
 
+def _default_warn(message: str) -> None:
+    print(f"mambaplace localize: warning: {message}", file=sys.stderr, flush=True)
+
+
+def _stack_rows(rows: list[dict], size: int) -> dict:
+    """One batch of ``size`` rows from per-text fields of one row each (padded with row 0)."""
+    rows = rows + [rows[0]] * (size - len(rows))
+    return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+
+
+class Localizer:
+    """Free text -> the best-matching cells of a map, and a position in each (the Python API
+    of ``mambaplace localize``).
+
+    ::
+
+        from mambaplace_jax import Localizer
+
+        loc = Localizer.from_workdir("runs/mambaplace-small")       # coarse (+ fine) model
+        loc.index("data/synthetic-small", split="test")              # built once, then loaded
+        out = loc.localize("The pose is north of a gray pole. ...", top_k=5)
+        for r in out["results"]:
+            print(r["rank"], r["scene"], r["cell_id"], r["score"], r["x"], r["y"])
+
+    ``localize`` returns the object ``mambaplace localize --json`` prints (see the module
+    docstring): ``{"query", "hints", "position", "results": [{"rank", "scene", "cell_id",
+    "score", "x", "y"}, ...]}``, x and y in world metres. ``localize_many`` does the same for a
+    list of texts, encoding them in batches of ``eval.batch_size`` and ranking them in one
+    blockwise top-k (``index.top_k``); each result equals ``localize`` of that text.
+
+    The cell embeddings of a map are kept in an index file (``eval.index``), by default
+    ``W/index/<map>-<split>-<hash>.npz``, keyed by the coarse checkpoint and the map's
+    manifest: ``index()`` loads it when the key matches and rebuilds (and rewrites) it when the
+    model or the map changed or the file is corrupt (with a warning). A work dir that cannot be
+    written to keeps the index in memory (with a warning).
+
+    Args of the constructor (``from_workdir`` takes the same keywords):
+      workdir: a loaded ``eval.workdir.TrainedWorkdir``.
+      warn: called with each warning (default: ``mambaplace localize: warning: ...`` on stderr).
+      block: cells per block of the top-k scan (bounded memory: O(queries x block)).
+      backend: top-k backend, ``auto`` (numpy on CPU, every local device on GPU / TPU),
+        ``numpy`` or ``jax``.
+    """
+
+    def __init__(self, workdir, *, warn: Optional[Callable[[str], None]] = None,
+                 block: int = cell_index.DEFAULT_BLOCK, backend: str = "auto"):
+        self.workdir = workdir
+        self.warn = warn or _default_warn
+        self.block, self.backend = int(block), backend
+        self.data: Optional[SplitData] = None
+        self.cells: Optional[cell_index.CellIndex] = None
+        self.built = False  # whether the last index() embedded the cells (False: loaded)
+
+    @classmethod
+    def from_workdir(cls, workdir, *, fine: bool = True, **kwargs) -> "Localizer":
+        """Load the best coarse (and, with ``fine``, the fine) checkpoint of a work dir.
+
+        Raises:
+          UserError: see ``eval.workdir.load_workdir``.
+        """
+        wd = load_workdir(workdir)
+        if not fine:
+            wd = dataclasses.replace(wd, fine=None)
+        return cls(wd, **kwargs)
+
+    # ------------------------------------------------------------------------- the map
+
+    def index(self, map_dir, split: str = "test", *, path=None, rebuild: bool = False,
+              must_save: bool = False) -> cell_index.CellIndex:
+        """Make the ``split`` cells of the dataset ``map_dir`` the map, loading their index or
+        building it (and saving it to ``path``, default ``index.default_path``).
+
+        Args:
+          rebuild: build it even when a valid index exists.
+          must_save: a failure to write the index is an error (else a warning).
+
+        Returns:
+          The ``CellIndex`` (also ``self.cells``; the split's data is ``self.data``).
+
+        Raises:
+          UserError: no such dataset, a split without cells, ``path`` is a folder, or (with
+            ``must_save``) the index cannot be written.
+        """
+        from mambaplace_jax.data import store
+
+        wd = self.workdir
+        root = Path(map_dir).absolute()
+        dataset = store.load_dataset(root, splits=[split])
+        try:
+            data = SplitData(dataset, split)
+        except ValueError as e:
+            raise UserError(f"--map {map_dir}: {e}; choose another --split or --map") from None
+        if data.num_cells == 0:
+            raise UserError(f"--map {map_dir}: split {split!r} has no cells; choose another "
+                            "--split or --map")
+        p = Path(path) if path is not None else cell_index.default_path(wd.path, root, split)
+        if p.is_dir():
+            raise UserError(f"--index {p} is a folder; give a file name (e.g. {p / 'map.npz'})")
+        key = {"model": cell_index.model_key(wd.path, wd.coarse),
+               "map": cell_index.map_key(root, split)}
+        cells = None if rebuild else self._load(p, key, data)
+        self.built = cells is None
+        if cells is None:
+            cells = self._build(data, key)
+            try:
+                cell_index.save(cells, p)
+            except OSError as e:
+                reason = e.strerror or type(e).__name__
+                if must_save:
+                    raise UserError(f"could not write the index {p} ({reason}); choose a "
+                                    "writable --index path") from None
+                self.warn(f"could not save the index to {p} ({reason}); using it in memory")
+        self.data, self.cells = data, cells
+        return cells
+
+    def _load(self, p: Path, key: dict, data: SplitData) -> Optional[cell_index.CellIndex]:
+        try:
+            cells = cell_index.load(p)
+        except FileNotFoundError:
+            return None
+        except (cell_index.CorruptIndexError, OSError) as e:
+            self.warn(f"{one_line(e, 300)}; refusing it and rebuilding the index")
+            return None
+        if cells.key != key:
+            self.warn(f"the index {p} was built for another checkpoint or map; rebuilding it")
+            return None
+        if (cells.num_cells != data.num_cells or cells.scene_names != list(data.scene_names)
+                or not np.array_equal(cells.cell_id, np.asarray(data.cell_id).astype(str))
+                or not np.array_equal(cells.cell_scene, data.cell_scene)):
+            self.warn(f"the index {p} does not list the map's cells; rebuilding it")
+            return None
+        return cells
+
+    def _build(self, data: SplitData, key: dict) -> cell_index.CellIndex:
+        """Embed every cell of ``data`` (the coarse model, as ``mambaplace evaluate`` does)."""
+        wd, config = self.workdir, self.workdir.config
+        emb = embed.embed_cells(wd.coarse.encoder(data_mesh(config.eval.batch_size)), data,
+                                config, seed=int(config.seed))
+        guards.check_finite(emb, "cell embeddings", wd.coarse, wd.path)
+        return cell_index.CellIndex(embeddings=emb, cell_id=data.cell_id,
+                                    cell_scene=data.cell_scene, scene_names=data.scene_names,
+                                    key=key)
+
+    def use(self, data: SplitData, cells: Optional[cell_index.CellIndex] = None) -> None:
+        """Make ``data`` the map directly (its cells embedded now when ``cells`` is None)."""
+        self.data = data
+        self.cells = cells if cells is not None else self._build(data, {})
+
+    # ------------------------------------------------------------------------- queries
+
+    def hints(self, text: str) -> list[str]:
+        """The 6 hint sentences of ``text`` (``split_hints``); its warnings go to ``warn``."""
+        hints, warnings = split_hints(text)
+        for w in warnings:
+            self.warn(w)
+        unk = unknown_words(self.workdir.tokenizer, hints)
+        if unk:
+            self.warn("words outside the training vocabulary (read as <unk>): " + ", ".join(unk))
+        return hints
+
+    def encode(self, hint_lists: list[list[str]]) -> np.ndarray:
+        """Text embeddings (Q, D) of Q hint lists, in batches of ``eval.batch_size``."""
+        wd = self.workdir
+        config = wd.config
+        bs = config.eval.batch_size
+        mesh = data_mesh(bs)
+        enc = wd.coarse.encoder(mesh)
+        out = []
+        for s in range(0, len(hint_lists), bs):
+            chunk = hint_lists[s:s + bs]
+            batch = _stack_rows([hint_fields(config, wd.tokenizer, h, 1) for h in chunk], bs)
+            batch["valid"] = np.arange(bs) < len(chunk)
+            out.append(enc.encode_text(batch, mesh)[:len(chunk)])
+        emb = np.concatenate(out) if out else np.zeros((0, wd.coarse.config.model.coarse_embed_dim),
+                                                       np.float32)
+        return guards.check_finite(emb, "text embeddings", wd.coarse, wd.path)
+
+    def _require_map(self):
+        if self.cells is None or self.data is None:
+            raise RuntimeError("no map: call Localizer.index(map_dir, split=...) first")
+
+    def _top_k(self, top_k: int) -> int:
+        if int(top_k) < 1:
+            raise UserError(f"--top-k must be at least 1, got {top_k}")
+        return min(int(top_k), self.cells.num_cells)
+
+    def localize(self, text: str, top_k: int = 5) -> dict:
+        """The ``--json`` object (module docstring) of one description: its ``top_k`` cells."""
+        return self.localize_many([text], top_k)[0]
+
+    def localize_many(self, texts: list[str], top_k: int = 5) -> list[dict]:
+        """``localize`` of each text (batched encoding and top-k; the same results)."""
+        if isinstance(texts, str):
+            raise TypeError("localize_many takes a list of texts; use localize for one")
+        return [out for out, _ in self._localize(list(texts), top_k)]
+
+    def _localize(self, texts: list[str], top_k: int) -> list[tuple[dict, np.ndarray]]:
+        self._require_map()
+        k = self._top_k(top_k)
+        if not all(isinstance(t, str) for t in texts):
+            raise TypeError("localize_many takes a list of strings")
+        hint_lists = [self.hints(t) for t in texts]
+        wd, cells = self.workdir, self.cells
+        q = self.encode(hint_lists)
+        top, _ = cells.search(q, k, block=self.block, backend=self.backend)
+        out = []
+        for query, hints, qe, t in zip(texts, hint_lists, q, top):
+            # the score as before the index: the query against its K cells
+            scores = guards.check_finite(cells.embeddings[t] @ qe, "scores", wd.coarse, wd.path)
+            out.append((self._result(query, hints, t, scores), t))
+        return out
+
+    def _result(self, query: str, hints: list[str], top: np.ndarray, scores: np.ndarray) -> dict:
+        wd, data = self.workdir, self.data
+        if wd.fine is not None:
+            pred = guards.check_finite(fine_positions(wd.fine, data, wd.tokenizer, hints, top),
+                                       "positions", wd.fine, wd.path)
+            xy = cells_to_world(data, top, pred)
+            position = "fine"
+        else:
+            bbox = data.cell_bbox_w[top]
+            xy = (bbox[:, :2] + bbox[:, 3:5]) / 2
+            position = "cell_center"
+        results = [{"rank": r + 1, "scene": data.scene_names[int(data.cell_scene[c])],
+                    "cell_id": str(data.cell_id[c]), "score": float(s),
+                    "x": float(p[0]), "y": float(p[1])}
+                   for r, (c, s, p) in enumerate(zip(top, scores, xy))]
+        return {"query": query, "hints": hints, "position": position, "results": results}
+
+
 def localize(wd, data: SplitData, query: str, top_k: int, *, warn=None
              ) -> tuple[dict, np.ndarray]:
-    """(the ``--json`` object of the module docstring, the top cells' indices (K,) in ``data``)."""
-    warn = warn or (lambda m: print(f"mambaplace localize: warning: {m}", file=sys.stderr))
-    hints, warnings = split_hints(query)
-    for w in warnings:
-        warn(w)
-    unk = unknown_words(wd.tokenizer, hints)
-    if unk:
-        warn("words outside the training vocabulary (read as <unk>): " + ", ".join(unk))
-    config = wd.config
-    cell_emb = embed.embed_cells(wd.coarse.encoder(data_mesh(config.eval.batch_size)), data,
-                                 config, seed=int(config.seed))
-    guards.check_finite(cell_emb, "cell embeddings", wd.coarse, wd.path)
-    q = guards.check_finite(encode_query(wd.coarse, wd.tokenizer, hints), "text embeddings",
-                            wd.coarse, wd.path)
-    top = metrics.top_k_cells(q[None], cell_emb, top_k)[0]
-    scores = guards.check_finite(cell_emb[top] @ q, "scores", wd.coarse, wd.path)
-    if wd.fine is not None:
-        pred = guards.check_finite(fine_positions(wd.fine, data, wd.tokenizer, hints, top),
-                                   "positions", wd.fine, wd.path)
-        xy = cells_to_world(data, top, pred)
-        position = "fine"
-    else:
-        bbox = data.cell_bbox_w[top]
-        xy = (bbox[:, :2] + bbox[:, 3:5]) / 2
-        position = "cell_center"
-    results = [{"rank": r + 1, "scene": data.scene_names[int(data.cell_scene[c])],
-                "cell_id": str(data.cell_id[c]), "score": float(s),
-                "x": float(p[0]), "y": float(p[1])}
-               for r, (c, s, p) in enumerate(zip(top, scores, xy))]
-    return {"query": query, "hints": hints, "position": position, "results": results}, top
+    """(the ``--json`` object of the module docstring, the top cells' indices (K,) in ``data``),
+    the cells embedded now (no index file; ``Localizer`` keeps one)."""
+    loc = Localizer(wd, warn=warn)
+    loc.use(data)
+    return loc._localize([query], top_k)[0]
 
 
 def format_table(out: dict) -> str:
@@ -218,26 +434,18 @@ def read_query(text_arg: str | None, file: str | None, *, stdin=None) -> str:
 
 
 def cli_localize(args) -> int:
-    from mambaplace_jax.data import store
-
     if args.top_k < 1:
         raise UserError(f"--top-k must be at least 1, got {args.top_k}")
     plot = guards.check_plot_path(args.plot) if args.plot else None
     query = read_query(args.text, getattr(args, "file", None))
-    wd = load_workdir(args.workdir)
-    dataset = store.load_dataset(args.map, splits=[args.split])
-    try:
-        data = SplitData(dataset, args.split)
-    except ValueError as e:
-        raise UserError(f"--map {args.map}: {e}; choose another --split or --map") from None
-    if data.num_cells == 0:
-        raise UserError(f"--map {args.map}: split {args.split!r} has no cells; choose another "
-                        "--split or --map")
+    loc = Localizer.from_workdir(args.workdir)
+    loc.index(args.map, args.split, path=getattr(args, "index", None))
+    data = loc.data
     top_k = min(args.top_k, data.num_cells)
     if top_k < args.top_k:
         print(f"mambaplace localize: warning: the map has only {data.num_cells} cells; "
               f"showing {top_k}", file=sys.stderr)
-    out, top = localize(wd, data, query, top_k)
+    out, top = loc._localize([query], top_k)[0]
     # The results first: a plot that cannot be written must not lose them.
     if args.json:
         print(json.dumps(out, allow_nan=False), flush=True)
@@ -252,4 +460,21 @@ def cli_localize(args) -> int:
                             "are complete") from None
         if not args.json:
             print(f"wrote {plot}")
+    return 0
+
+
+def cli_index(args) -> int:
+    """``mambaplace index``: build (or check) the cell index of a map ahead of time."""
+    import time
+
+    t0 = time.perf_counter()
+    loc = Localizer.from_workdir(args.workdir, fine=False,
+                                 warn=lambda m: print(f"mambaplace index: warning: {m}",
+                                                      file=sys.stderr, flush=True))
+    cells = loc.index(args.map, args.split, path=args.index, rebuild=args.rebuild,
+                      must_save=True)
+    what = "built" if loc.built else "up to date"
+    print(f"{cells.path}: {what} ({cells.num_cells} cells x {cells.dim}, coarse step "
+          f"{loc.workdir.coarse.step}, split {args.split}; {time.perf_counter() - t0:.1f} s)",
+          flush=True)
     return 0
