@@ -24,7 +24,6 @@ candidate step and says so. A state with non-finite values is never written
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -39,6 +38,7 @@ import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as policies
 
 from mambaplace_jax.errors import CheckpointError
+from mambaplace_jax.files import sha256_file
 from mambaplace_jax.parallel import barrier, fetch, is_primary
 
 CHECKSUMS = "checksums.json"
@@ -74,15 +74,8 @@ def _shape_dtype(x) -> jax.ShapeDtypeStruct:
 
 
 def _file_digests(root: Path) -> dict[str, list]:
-    out = {}
-    for p in sorted(root.rglob("*")):
-        if p.is_file() and p.name != CHECKSUMS:
-            h = hashlib.sha256()
-            with open(p, "rb") as f:
-                for chunk in iter(lambda: f.read(1 << 20), b""):
-                    h.update(chunk)
-            out[p.relative_to(root).as_posix()] = [p.stat().st_size, h.hexdigest()]
-    return out
+    return {p.relative_to(root).as_posix(): [p.stat().st_size, sha256_file(p)]
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name != CHECKSUMS}
 
 
 class Checkpointer:

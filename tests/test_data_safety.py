@@ -20,6 +20,7 @@ from mambaplace_jax.data import kitti360pose as k3
 from mambaplace_jax.data import scene as sm
 from mambaplace_jax.data import stats, store, unpickle
 from mambaplace_jax.errors import UserError
+from mambaplace_jax.files import sha256_file
 from scene_factory import make_scene, write_scenes
 from test_kitti360pose import MODULES, _bag, mods, to_pickled, write_src  # noqa: F401 (fixture)
 
@@ -315,7 +316,7 @@ def _rewrite(root, scene, field, change):
     np.save(path, arr, allow_pickle=False)
     mf = root / "manifest.json"
     m = json.loads(mf.read_text())
-    m["scenes"][scene]["files"][field] = {"sha256": store._sha256(path),
+    m["scenes"][scene]["files"][field] = {"sha256": sha256_file(path),
                                           "bytes": path.stat().st_size}
     mf.write_text(json.dumps(m))
 

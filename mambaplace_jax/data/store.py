@@ -22,7 +22,6 @@ hidden temporary folders of killed writes.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import re
@@ -34,7 +33,8 @@ from typing import Any, Iterable, Optional
 import numpy as np
 
 from mambaplace_jax.data import scene as sm
-from mambaplace_jax.errors import DataError, OutputError, UserError, one_line  # noqa: F401 (re-exported)
+from mambaplace_jax.errors import DataError, OutputError, UserError, one_line
+from mambaplace_jax.files import sha256_file  # noqa: F401 (re-exported)
 
 FORMAT_NAME = "mambaplace-dataset"
 FORMAT_VERSION = 1
@@ -533,14 +533,6 @@ def read_json_file(path: Path, limit: int, record: str) -> Any:
 
 # ----------------------------------------------------------------------------- write
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _entries(folder: Path) -> list[str]:
     return sorted(os.listdir(folder))
 
@@ -714,7 +706,7 @@ def write_dataset(out_dir: str | os.PathLike, scenes: Iterable[tuple[str, dict[s
             for field, arr in _typed(arrays).items():
                 path = d / f"{field}.npy"
                 np.save(path, arr, allow_pickle=False)
-                files[field] = {"sha256": _sha256(path), "bytes": path.stat().st_size}
+                files[field] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
             manifest["splits"][split].append(name)
             manifest["scenes"][name] = {
                 "split": split, "files": files,
@@ -764,7 +756,7 @@ def load_scene_arrays(root: Path, name: str, entry: dict, *, verify: bool = True
                 raise DataError(str(path), f"scene {name}", field,
                                 f"size {size} != {info['bytes']} in the manifest "
                                 "(truncated or replaced file); re-create the dataset")
-            if verify and _sha256(path) != info["sha256"]:
+            if verify and sha256_file(path) != info["sha256"]:
                 raise DataError(str(path), f"scene {name}", field,
                                 "checksum mismatch (corrupt file); re-create the dataset")
             arrays[field] = np.load(path, mmap_mode="r", allow_pickle=False)

@@ -32,15 +32,13 @@ into place; the path is checked before anything runs.
 from __future__ import annotations
 
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
-
 
 from mambaplace_jax.errors import UserError, user_message, warn
 from mambaplace_jax.eval import pipeline, plots
 from mambaplace_jax.eval.workdir import data_dir, load_workdir
+from mambaplace_jax.files import write_atomic
 
 
 def format_tables(res: pipeline.EvalResult, method: str) -> str:
@@ -121,25 +119,9 @@ def check_rankings_path(path: str) -> Path:
 
 
 def write_jsonl(path: Path, rows: list[dict]) -> None:
-    """``rows`` as JSON lines, atomically (temporary file in the same folder, ``os.replace``)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.absolute().parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            for row in rows:
-                f.write(json.dumps(row, allow_nan=False) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    """``rows`` as JSON lines, atomically (``files.write_atomic``)."""
+    write_atomic(path, lambda f: f.writelines(json.dumps(row, allow_nan=False) + "\n"
+                                              for row in rows), text=True)
 
 
 def cli_evaluate(args) -> int:

@@ -49,7 +49,6 @@ import hashlib
 import json
 import os
 import re
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Optional
@@ -59,6 +58,7 @@ import numpy as np
 from mambaplace_jax import workdir as wdlayout
 from mambaplace_jax.checkpointing import CHECKSUMS
 from mambaplace_jax.data import store
+from mambaplace_jax.files import sha256_file, write_atomic
 
 FORMAT = "mambaplace-cell-index"
 VERSION = 1
@@ -74,25 +74,17 @@ class CorruptIndexError(Exception):
 
 # ----------------------------------------------------------------------------- keys
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def checkpoint_digest(step_dir: str | os.PathLike) -> str:
     """sha256 of a checkpoint step: of its ``checksums.json``, else of every file (names,
     sizes, contents) for a step saved before checksums existed."""
     d = Path(step_dir)
     if (d / CHECKSUMS).is_file():
-        return _sha256_file(d / CHECKSUMS)
+        return sha256_file(d / CHECKSUMS)
     h = hashlib.sha256()
     for p in sorted(d.rglob("*")):
         if p.is_file():
             h.update(f"{p.relative_to(d).as_posix()}\0{p.stat().st_size}\0".encode())
-            h.update(_sha256_file(p).encode())
+            h.update(sha256_file(p).encode())
     return h.hexdigest()
 
 
@@ -105,7 +97,7 @@ def model_key(workdir: str | os.PathLike, stage_model) -> dict:
 
 def map_key(map_dir: str | os.PathLike, split: str) -> dict:
     """``{"manifest_sha256", "split"}`` of a dataset folder."""
-    return {"manifest_sha256": _sha256_file(Path(map_dir) / store.MANIFEST), "split": split}
+    return {"manifest_sha256": sha256_file(Path(map_dir) / store.MANIFEST), "split": split}
 
 
 def default_path(workdir: str | os.PathLike, map_dir: str | os.PathLike, split: str) -> Path:
@@ -168,8 +160,8 @@ class CellIndex:
 
 
 def save(index: CellIndex, path: str | os.PathLike) -> Path:
-    """Write ``index`` to ``path`` atomically (temporary file in the same folder, fsync,
-    ``os.replace``); creates the folder. Returns the path."""
+    """Write ``index`` to ``path`` atomically (``files.write_atomic``); creates the folder.
+    Returns the path."""
     path = Path(path)
     emb = index.embeddings
     if not np.isfinite(emb).all():
@@ -177,30 +169,15 @@ def save(index: CellIndex, path: str | os.PathLike) -> Path:
     meta = {"format": FORMAT, "version": VERSION, "key": index.key, "num_cells": index.num_cells,
             "dim": index.dim, "embeddings_sha256": hashlib.sha256(emb.tobytes()).hexdigest()}
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, embeddings=emb, cell_id=index.cell_id, cell_scene=index.cell_scene,
-                     scene_names=np.asarray(index.scene_names, dtype=str),
-                     meta=np.asarray(json.dumps(meta, sort_keys=True)))
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+
+    def write(f):
+        np.savez(f, embeddings=emb, cell_id=index.cell_id, cell_scene=index.cell_scene,
+                 scene_names=np.asarray(index.scene_names, dtype=str),
+                 meta=np.asarray(json.dumps(meta, sort_keys=True)))
+
+    write_atomic(path, write)
     index.path = path
     return path
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def read_meta(path: str | os.PathLike) -> dict:

@@ -30,7 +30,6 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 from typing import Sequence
 
 import jax
@@ -39,6 +38,7 @@ import numpy as np
 from flax import nnx
 from tqdm.auto import tqdm
 
+from mambaplace_jax.files import sha256_file, write_atomic
 from mambaplace_jax.text.t5 import T5Config, load_t5_encoder, weight_files
 from mambaplace_jax.text.t5_tokenizer import T5Tokenizer
 
@@ -47,14 +47,6 @@ log = logging.getLogger(__name__)
 FORMAT_VERSION = 1
 _DTYPES = ("float32", "float16")
 _MIB = 1 << 20
-
-
-def _sha256_file(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(_MIB), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _sha256_head_tail(path: str) -> str:
@@ -73,8 +65,8 @@ def checkpoint_identity(t5_dir: str | os.PathLike, tokenizer_file: str) -> dict:
     t5_dir = os.fspath(t5_dir)
     return {
         "format_version": FORMAT_VERSION,
-        "config_sha256": _sha256_file(os.path.join(t5_dir, "config.json")),
-        "tokenizer": [os.path.basename(tokenizer_file), _sha256_file(tokenizer_file)],
+        "config_sha256": sha256_file(os.path.join(t5_dir, "config.json")),
+        "tokenizer": [os.path.basename(tokenizer_file), sha256_file(tokenizer_file)],
         "weights": [[os.path.basename(p), os.path.getsize(p), _sha256_head_tail(p)]
                     for p in weight_files(t5_dir)],
     }
@@ -126,8 +118,8 @@ class T5FeatureCache:
         os.makedirs(self.directory, exist_ok=True)
         meta = dict(identity, t5_dir=os.path.abspath(self.t5_dir), max_length=max_length,
                     dtype=dtype)
-        self._write_atomic(os.path.join(self.directory, "meta.json"),
-                           lambda f: f.write(json.dumps(meta, indent=1).encode()))
+        write_atomic(os.path.join(self.directory, "meta.json"),
+                     lambda f: f.write(json.dumps(meta, indent=1).encode()))
         self._index: dict[str, tuple[str, int]] = {}  # sentence -> (shard file name, row)
         self._loaded: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # shard -> (features, mask)
         self._encode = None  # jitted encoder, built on the first cache miss
@@ -181,28 +173,13 @@ class T5FeatureCache:
             self._loaded[name] = (feats, arrays["mask"])
         return self._loaded[name]
 
-    @staticmethod
-    def _write_atomic(path: str, write) -> None:
-        directory = os.path.dirname(path)
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".partial")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                write(f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
-
     def _write_shard(self, sentences: list[str], features: np.ndarray, mask: np.ndarray) -> None:
         sents = np.array(sentences, dtype=str)
         checksum = _checksum(sents, features, mask)
         name = f"shard-{bytes(checksum).hex()[:24]}.npz"
-        self._write_atomic(os.path.join(self.directory, name),
-                           lambda f: np.savez(f, sentences=sents, features=features, mask=mask,
-                                              checksum=checksum))
+        write_atomic(os.path.join(self.directory, name),
+                     lambda f: np.savez(f, sentences=sents, features=features, mask=mask,
+                                        checksum=checksum))
         self._loaded[name] = (features, mask)
         for row, s in enumerate(sentences):
             self._index.setdefault(s, (name, row))

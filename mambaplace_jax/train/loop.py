@@ -28,6 +28,7 @@ from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.errors import Preempted, ProcessLost, TrainingError, UserError, one_line
 from mambaplace_jax.eval import embed
 from mambaplace_jax.eval import metrics as embed_metrics
+from mambaplace_jax.files import write_atomic
 from mambaplace_jax.models import STAGES, split_model
 from mambaplace_jax.parallel import (any_process, data_mesh, fetch, is_primary, local,
                                      process_rows, replicate, shard_batch)
@@ -44,10 +45,8 @@ def load_tokenizer(workdir: Path, train_data: SplitData) -> text.WordTokenizer:
     if path.exists():
         return text.WordTokenizer.from_json(path.read_text())
     tok = text.WordTokenizer.build(train_data.sentences())  # the same in every process
-    if is_primary():
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(tok.to_json())
-        os.replace(tmp, path)  # another process never reads half a file
+    if is_primary():  # atomic: another process never reads half a file
+        write_atomic(path, lambda f: f.write(tok.to_json()), text=True)
     return tok
 
 
@@ -284,8 +283,8 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
         log(f"--resume: no checkpoint in {ckdir} yet, starting from scratch")
     # Only now that the run's state fits: a failed resume leaves the old config.json as it was.
     if is_primary():
-        (workdir / wd.CONFIG_FILE).write_text(config.to_json_best_effort(indent=1,
-                                                                         sort_keys=True))
+        write_atomic(workdir / wd.CONFIG_FILE, lambda f: f.write(
+            config.to_json_best_effort(indent=1, sort_keys=True)), text=True)
     state = replicate(state, mesh)
     rng = replicate(jax.random.PRNGKey(config.seed), mesh)
     train_step = jax.jit(steps.make_train_step(graphdef, tx, make_stage(stage, config)),
