@@ -83,3 +83,16 @@ def test_scene_retrieval_recall_ranks_only_the_query_scene():
     args = (texts, cells, np.array([1, 2, 2]), np.array([0, 1, 1]), cell_scene)
     assert metrics.scene_retrieval_recall(*args, k=1) == 1 / 3
     assert metrics.scene_retrieval_recall(*args, k=2) == 1.0
+
+
+def test_top_k_cells_in_query_blocks_equals_one_full_sort():
+    from mambaplace_jax.eval.metrics import top_k_cells
+
+    rng = np.random.default_rng(0)
+    text = rng.normal(size=(37, 8)).astype(np.float32)
+    cells = rng.normal(size=(50, 8)).astype(np.float32)
+    cells[7] = cells[3]  # exact ties: the lower cell index first
+    want = np.argsort(-(text @ cells.T), axis=1, kind="stable")[:, :5]
+    for block in (1, 5, 37, 1024):
+        np.testing.assert_array_equal(top_k_cells(text, cells, 5, block=block), want)
+    assert top_k_cells(text, cells[:3], 5).shape == (37, 3)

@@ -7,14 +7,22 @@ from typing import Sequence
 import numpy as np
 
 
-def top_k_cells(text_emb: np.ndarray, cell_emb: np.ndarray, k: int) -> np.ndarray:
+def top_k_cells(text_emb: np.ndarray, cell_emb: np.ndarray, k: int, *,
+                block: int = 1024) -> np.ndarray:
     """Indices (Q, k) of the cells with the highest dot-product score for each query, best first.
 
     Ties are broken by the lower cell index (stable), so results do not depend on the BLAS.
+    Queries go ``block`` at a time, so memory is ``block`` x C scores, not Q x C (each row's
+    scores and sort are those of the whole matrix).
     """
-    scores = np.asarray(text_emb, np.float32) @ np.asarray(cell_emb, np.float32).T
-    k = min(k, scores.shape[1])
-    return np.argsort(-scores, axis=1, kind="stable")[:, :k]
+    text_emb = np.asarray(text_emb, np.float32)
+    cell_emb = np.asarray(cell_emb, np.float32)
+    k = min(k, cell_emb.shape[0])
+    out = np.empty((text_emb.shape[0], k), np.int64)
+    for s in range(0, text_emb.shape[0], block):
+        scores = text_emb[s:s + block] @ cell_emb.T
+        out[s:s + block] = np.argsort(-scores, axis=1, kind="stable")[:, :k]
+    return out
 
 
 def retrieval_recall(top: np.ndarray, gt_cell: np.ndarray, ks: Sequence[int] = (1, 3, 5)
