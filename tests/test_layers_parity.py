@@ -206,14 +206,11 @@ def test_encoder_layer_train_dropout_keyed():
 
 
 def get_mlp_ref(channels, final_relu):
-    """Re-statement of the originals' get_mlp (final_relu=True) / get_mlp2 (False)."""
-    blocks = []
-    for i in range(1, len(channels)):
-        layers = [nn.Linear(channels[i - 1], channels[i]), nn.BatchNorm1d(channels[i])]
-        if final_relu or i < len(channels) - 1:
-            layers.append(nn.ReLU())
-        blocks.append(nn.Sequential(*layers))
-    return nn.Sequential(*blocks)
+    """The originals' get_mlp (final_relu=True) / get_mlp2 (False), re-stated once for the
+    parity tests and the benchmark (``benchmarks/torch_models.py``)."""
+    from benchmarks.torch_models import get_mlp
+
+    return get_mlp(channels, final_relu)
 
 
 CHANNELS = [6, 12, 8]

@@ -36,7 +36,7 @@ import sys
 from pathlib import Path
 
 from mambaplace_jax.errors import UserError, user_message, warn
-from mambaplace_jax.eval import pipeline, plots
+from mambaplace_jax.eval import guards, pipeline, plots
 from mambaplace_jax.eval.workdir import data_dir, load_workdir
 from mambaplace_jax.files import write_atomic
 
@@ -107,15 +107,7 @@ def ranking_rows(res: pipeline.EvalResult, data) -> list[dict]:
 
 def check_rankings_path(path: str) -> Path:
     """An explicit ``--rankings`` path: a file name in an existing folder."""
-    p = Path(path)
-    if p.is_dir():
-        raise UserError(f"--rankings {path} is a folder; give a file name such as rankings.jsonl")
-    parent = p.absolute().parent
-    if not parent.is_dir():
-        what = "is a file" if parent.exists() else "does not exist"
-        raise UserError(f"--rankings {path}: the folder {parent} {what}; create it or choose "
-                        "another --rankings")
-    return p
+    return guards.check_output_path(path, "--rankings", "a file name such as rankings.jsonl")
 
 
 def write_jsonl(path: Path, rows: list[dict]) -> None:

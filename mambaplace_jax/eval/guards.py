@@ -85,16 +85,22 @@ def check_finite(values, what: str, stage, workdir) -> np.ndarray:
     return a
 
 
-def check_plot_path(path: str) -> Path:
-    """An explicit ``--plot`` path: a ``.png`` file name in an existing folder."""
+def check_output_path(path: str, flag: str, what: str) -> Path:
+    """An explicit output path (``flag`` names the option): a file name in an existing folder;
+    ``what`` says which file name to give (e.g. "a file name ending in .png")."""
     p = Path(path)
-    if p.suffix.lower() != ".png":
-        raise UserError(f"--plot {path}: the plot is a PNG; give a file name ending in .png")
     if p.is_dir():
-        raise UserError(f"--plot {path} is a folder; give a file name ending in .png")
+        raise UserError(f"{flag} {path} is a folder; give {what}")
     parent = p.absolute().parent
     if not parent.is_dir():
-        what = "is a file" if parent.exists() else "does not exist"
-        raise UserError(f"--plot {path}: the folder {parent} {what}; create it or choose "
-                        "another --plot")
+        state = "is a file" if parent.exists() else "does not exist"
+        raise UserError(f"{flag} {path}: the folder {parent} {state}; create it or choose "
+                        f"another {flag}")
     return p
+
+
+def check_plot_path(path: str) -> Path:
+    """An explicit ``--plot`` path: a ``.png`` file name in an existing folder."""
+    if Path(path).suffix.lower() != ".png":
+        raise UserError(f"--plot {path}: the plot is a PNG; give a file name ending in .png")
+    return check_output_path(path, "--plot", "a file name ending in .png")
