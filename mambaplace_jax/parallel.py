@@ -40,8 +40,8 @@ def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] =
         return False
     if num_processes is not None and not 0 <= process_id < num_processes:
         raise UserError(f"--process-id {process_id} must be in 0..{num_processes - 1}")
-    if jax.config.jax_platforms in (None, "", "cpu") or "cpu" in str(jax.config.jax_platforms):
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # Configures the CPU client's collectives only; GPU / TPU ones are unaffected.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
                                process_id=process_id, initialization_timeout=timeout_s,
                                heartbeat_timeout_seconds=timeout_s)

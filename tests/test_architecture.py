@@ -130,7 +130,7 @@ def test_the_checker_sees_lazy_and_relative_imports(tmp_path, monkeypatch):
     pkg.mkdir(parents=True)
     f = pkg / "bad.py"
     f.write_text("from .mamba import Mamba\n\ndef g():\n    from mambaplace_jax.train import loop\n")
-    monkeypatch.setattr(__import__(__name__), "REPO", tmp_path)
+    monkeypatch.setitem(globals(), "REPO", tmp_path)
     assert [t for _, t in _imports(f)] == ["mambaplace_jax.nn.mamba", "mambaplace_jax.train"]
 
 
