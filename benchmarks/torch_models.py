@@ -275,7 +275,7 @@ class BatchNorm(nn.BatchNorm1d):
         self.running_var.copy_(torch.where(ok, (1 - m) * self.running_var + m * unbiased, self.running_var))
 
     def forward_grouped(self, x, mask, group_valid):
-        """Train mode with statistics per group (PointNet's cells, ``pointnet._per_cell_train``):
+        """Train mode with statistics per group (PointNet's cells, ``pointnet._cell_statistics``):
         x (G, R, C), mask (G, R); running statistics take one momentum step per valid group, in order."""
         w = mask.unsqueeze(-1).to(x.dtype)
         n = w.sum(1)  # (G, 1)

@@ -86,35 +86,43 @@ def test_radius_rule_strict_and_first_k():
 def test_point_conv_self_loop_quirk():
     # One group of 2 objects with 4 points each, 2 sampled per object. Targets are numbered
     # 0..3 over the group, sources 0..7; target t gets source t as extra neighbour.
-    nbr_idx = np.array([[[[0, 2], [1, 0]], [[3, 0], [2, 1]]]])  # (G=1, O=2, S=2, K=2), per object
-    nbr_valid = np.array([[[[True, True], [True, False]], [[True, False], [True, True]]]])
-    idx, valid = pn.point_conv_neighbors(jnp.asarray(nbr_idx), jnp.asarray(nbr_valid), n_src=4)
+    # Rows 0, 1 are the cell's objects (a second cell's row 2 shows the offsets are per cell).
+    nbr_idx = np.array([[[0, 2], [1, 0]], [[3, 0], [2, 1]], [[1, 0], [0, 0]]])  # (C=3, S=2, K=2)
+    nbr_valid = np.array([[[True, True], [True, False]], [[True, False], [True, True]],
+                          [[True, False], [False, False]]])
+    layout = pn.object_layout(jnp.array([[True, True], [True, False]]), jnp.array([0, 1, 2, -1]))
+    assert np.asarray(layout.first).tolist() == [0, 0, 2, 3] and np.asarray(layout.rank).tolist()[:3] == [0, 1, 0]
+    idx, valid = pn.point_conv_neighbors(jnp.asarray(nbr_idx), jnp.asarray(nbr_valid),
+                                         layout.first[:3], layout.rank[:3], n_src=4)
     idx, valid = np.asarray(idx), np.asarray(valid)
-    sets = [sorted(set(idx[0, o, s][valid[0, o, s]].tolist())) for o in range(2) for s in range(2)]
+    sets = [sorted(set(idx[o, s][valid[o, s]].tolist())) for o in range(2) for s in range(2)]
     # target 0: radius {0, 2} already holds source 0 -> no duplicate.
     # target 1: radius {1} holds source 1 -> {1}.
     # target 2 (object 1, sample 0): radius {object1:3} = {7}, plus source 2 (object 0!) -> {2, 7}.
     # target 3 (object 1, sample 1): radius {6, 5}, plus source 3 of object 0 -> {3, 5, 6}.
     assert sets == [[0, 2], [1], [2, 7], [3, 5, 6]]
+    # Row 2 (cell 1, its first object): radius {9} plus source 0 of its own cell, flat 8.
+    assert sorted(idx[2, 0][valid[2, 0]].tolist()) == [8, 9]
     # No duplicated edges (matters for BatchNorm statistics over edges).
-    counts = valid.sum(-1)
-    assert counts.tolist() == [[[2, 1], [2, 3]]]
+    counts = valid[:2].sum(-1)
+    assert counts.tolist() == [[2, 1], [2, 3]]
 
-    # First Linear of the messages: concat(x_j, pos_j - pos_i) @ W + b, group-global indices.
+    # First Linear of the messages: concat(x_j, pos_j - pos_i) @ W + b, flat point indices.
+    idx = idx[:2]
     rng = np.random.default_rng(2)
-    x = rng.normal(size=(1, 2, 4, 5))
-    pos = rng.normal(size=(1, 2, 4, 3))
+    x = rng.normal(size=(2, 4, 5))
+    pos = rng.normal(size=(2, 4, 3))
     w, b = rng.normal(size=(8, 6)), rng.normal(size=6)
-    tgt = pos[:, :, :2]
+    tgt = pos[:, :2]
     with jax.enable_x64(True):
         got = np.asarray(pn.point_conv_first_linear(*map(jnp.asarray, (x, pos, tgt, idx, w, b))))
     flat_x, flat_p = x.reshape(8, 5), pos.reshape(8, 3)
     for o in range(2):
         for s in range(2):
             for k in range(idx.shape[-1]):
-                j = idx[0, o, s, k]
-                want = np.concatenate([flat_x[j], flat_p[j] - tgt[0, o, s]]) @ w + b
-                np.testing.assert_allclose(got[0, o, s, k], want, rtol=1e-12, atol=1e-12)
+                j = idx[o, s, k]
+                want = np.concatenate([flat_x[j], flat_p[j] - tgt[o, s]]) @ w + b
+                np.testing.assert_allclose(got[o, s, k], want, rtol=1e-12, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- network vs torch

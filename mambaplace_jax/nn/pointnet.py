@@ -8,12 +8,17 @@ Terminology: a *group* is what the reference feeds to one PointNet call — one 
 objects of one cell (or, when pretraining the classifier, one batch of objects). Point indices in the
 reference are global inside a group (object ``o``, point ``j`` -> ``o * N + j``), and one quirk of
 ``PointNetConv`` (the self-loop, see ``point_conv_neighbors``) crosses objects through that global
-numbering, so the PointConv here works on whole groups ``(G, O, N, ...)``.
+numbering. Here the objects of all groups are rows of one flat list, each group's objects
+consecutive (``object_layout``), and the self-loop is resolved through the row of the group's first
+object. Cost: see ``_pooled_mlp`` (rows built a block of objects at a time, the last BatchNorm
+after the max, padding compacted away with ``object_slots``).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -109,126 +114,251 @@ def radius_neighbors(
 
 
 def point_conv_neighbors(
-    nbr_idx: jax.Array, nbr_valid: jax.Array, n_src: int
+    nbr_idx: jax.Array, nbr_valid: jax.Array, first: jax.Array, rank: jax.Array, n_src: int
 ) -> tuple[jax.Array, jax.Array]:
-    """Neighbour lists of PyG ``PointNetConv`` for one group, with its self-loop quirk.
+    """Neighbour lists of PyG ``PointNetConv``, with its self-loop quirk, on compacted objects.
 
-    The reference builds ``edge_index`` from ``radius`` with group-global indices, then
+    The reference builds ``edge_index`` from ``radius`` with indices global inside a cell, then
     ``remove_self_loops`` (drops edges whose source index equals the target index *numerically*)
     and ``add_self_loops(num_nodes=#targets)`` (adds edge t -> t for every target t). Target t is
-    the t-th *sampled* point of the group, source t the t-th point of the full (unsampled) set, so
+    the t-th *sampled* point of the cell, source t the t-th point of the full (unsampled) set, so
     the net neighbour set of target t is its radius neighbours plus source point t — usually a
-    different point, and for objects o >= 1 one of an earlier object (``t // n_src``). A radius
-    neighbour that already is source t is kept once.
+    different point, and for the cell's objects q >= 1 one of an earlier object (``t // n_src``).
+    A radius neighbour that already is source t is kept once.
+
+    Objects are rows of one flat list (``object_layout``): a cell's objects are consecutive rows
+    from ``first``, the q-th of them at row ``first + q`` (``rank`` q).
 
     Args:
-      nbr_idx: (G, O, S, K) per-object source indices from ``radius_neighbors``.
-      nbr_valid: (G, O, S, K) bool.
+      nbr_idx: (C, S, K) per-object source indices from ``radius_neighbors``.
+      nbr_valid: (C, S, K) bool.
+      first: (C,) int, row of the first object of each row's cell.
+      rank: (C,) int, position of each row inside its cell.
       n_src: N, source points per object.
 
     Returns:
-      idx: (G, O, S, K + 1) int32 group-global source indices (into the group's O * N points);
-        the last slot is the self-loop.
-      valid: (G, O, S, K + 1) bool.
+      idx: (C, S, K + 1) int32 indices into the flat (C * N) source points; the last slot is
+        the self-loop.
+      valid: (C, S, K + 1) bool.
     """
-    _, o, s, _ = nbr_idx.shape
-    obj = jnp.arange(o, dtype=jnp.int32)[:, None, None]
-    glob = obj * n_src + nbr_idx  # (G, O, S, K)
-    target = (obj * s + jnp.arange(s, dtype=jnp.int32)[None, :, None])  # (O, S, 1) global target id
-    target = jnp.broadcast_to(target, nbr_idx.shape[:-1] + (1,))
-    dup = jnp.any(nbr_valid & (glob == target), axis=-1, keepdims=True)
-    idx = jnp.concatenate([glob, target], axis=-1)
-    valid = jnp.concatenate([nbr_valid, ~dup], axis=-1)
-    return idx, valid
+    c, s, _ = nbr_idx.shape
+    row = jnp.arange(c, dtype=jnp.int32)[:, None]
+    target = rank[:, None] * s + jnp.arange(s, dtype=jnp.int32)  # (C, S) cell-global target id
+    loop_row = first[:, None] + target // n_src
+    loop_pt = target % n_src
+    dup = jnp.any(nbr_valid & (nbr_idx == loop_pt[..., None]) & (loop_row == row)[..., None], -1)
+    idx = jnp.concatenate([row[..., None] * n_src + nbr_idx, (loop_row * n_src + loop_pt)[..., None]], -1)
+    valid = jnp.concatenate([nbr_valid, ~dup[..., None]], axis=-1)
+    return idx.astype(jnp.int32), valid
 
 
-def point_conv_first_linear(
-    x_src: jax.Array,
-    pos_src: jax.Array,
-    pos_tgt: jax.Array,
-    idx: jax.Array,
-    kernel: jax.Array,
-    bias: jax.Array,
-) -> jax.Array:
-    """First Linear of ``local_nn`` on every message input ``concat(x_j, pos_j - pos_i)``.
+def point_projection(x_src: jax.Array, pos_src: jax.Array, kernel: jax.Array) -> jax.Array:
+    """The first Linear of ``local_nn`` without bias and target term, once per source point.
 
-    Computed as ``(x_j W_x + pos_j W_p) - pos_i W_p + b``: the projection runs once per point
-    instead of once per edge (~16x fewer rows at K = 32), then is gathered per edge. Equal to the
-    concat form up to float rounding.
+    The message input is ``concat(x_j, pos_j - pos_i)``, so its first Linear is
+    ``(x_j W_x + pos_j W_p) - pos_i W_p + b``: the projection runs once per point instead of once
+    per edge (~16x fewer rows at K = 32) and is gathered per edge (``point_messages``). Equal to
+    the concat form up to float rounding.
 
     Args:
-      x_src: (G, O, N, C) source features.
-      pos_src: (G, O, N, 3) source positions.
-      pos_tgt: (G, O, S, 3) target (sampled) positions.
-      idx: (G, O, S, K') group-global source indices from ``point_conv_neighbors``.
-      kernel: (C + 3, H) Linear kernel (rows: features, then the 3 relative-position inputs).
-      bias: (H,).
+      x_src: (C, N, F) source features; pos_src: (C, N, 3); kernel: (F + 3, H).
 
     Returns:
-      (G, O, S, K', H).
+      (C * N, H), rows in the flat point order of ``point_conv_neighbors``.
     """
-    g, o, n, c = x_src.shape
-    w_x, w_p = kernel[:c], kernel[c:]
-    src = (x_src @ w_x + pos_src @ w_p).reshape(g, o * n, -1)
-    per_edge = jax.vmap(lambda a, i: jnp.take(a, i, axis=0))(src, idx.reshape(g, -1))
-    per_edge = per_edge.reshape(idx.shape + (-1,))
-    return per_edge - (pos_tgt @ w_p)[..., None, :] + bias
+    f = x_src.shape[-1]
+    proj = x_src @ kernel[:f] + pos_src @ kernel[f:]
+    return proj.reshape(-1, proj.shape[-1])
 
 
-# ----------------------------------------------------------------------------- network
-
-
-def _mlp_rest(mlp: MLP, h: jax.Array, mask: jax.Array | None, train: bool) -> jax.Array:
-    """``mlp`` after its first Linear: BatchNorm -> ReLU of block 0, then the remaining blocks."""
-    first = mlp.layers[0]
-    h = first.bn(h, mask=mask, train=train)
-    h = jax.nn.relu(h) if first.relu else h
-    for layer in mlp.layers[1:]:
-        h = layer(h, mask=mask, train=train)
-    return h
-
-
-def _per_cell_train(mlp: MLP, apply, x: jax.Array, mask: jax.Array, cell_valid: jax.Array) -> jax.Array:
-    """Run ``apply(mlp, x, mask)`` in train mode with BatchNorm statistics per group (cell).
-
-    The reference calls PointNet once per cell, so each BatchNorm normalizes with the statistics of
-    that cell's rows and its running statistics take one EMA step per cell, in cell order. Here
-    ``apply`` is vmapped over cells (per-cell batch statistics); each cell's vmapped update
-    ``u_c = (1 - m) r + m b_c`` yields ``m b_c``, and the EMA steps are then replayed in order over
-    the cells that hold any valid object: ``r <- (1 - m) r + m b_c``. This equals the sequential
-    reference up to float rounding.
+def point_messages(table: jax.Array, idx: jax.Array, target: jax.Array, bias: jax.Array) -> jax.Array:
+    """First-Linear outputs per edge: ``table[b, idx[b]] - target + bias``, per object b.
 
     Args:
-      mlp: the MLP (its BatchNorm running statistics are updated in place).
-      apply: ``(mlp, x (R, C_in), mask (R,)) -> (R, C_out)``, calling its BatchNorms with train=True.
-      x: (G, R, C_in) rows per cell.
-      mask: (G, R) bool, rows that enter the statistics.
-      cell_valid: (G,) bool, cells that the reference would have run.
+      table: (B, R, H) projected source rows of each object (``point_projection``).
+      idx: (B, S, K') indices into each object's R rows.
+      target: (B, S, H) the targets' ``pos_i W_p``; bias: (H,).
 
     Returns:
-      (G, R, C_out).
+      (B, S, K', H).
     """
-    graphdef, stats, rest = nnx.split(mlp, nnx.BatchStat, ...)
+    b, s, k = idx.shape
+    rows = jax.vmap(lambda t, i: jnp.take(t, i, axis=0))(table, idx.reshape(b, s * k))
+    return rows.reshape(b, s, k, -1) - target[:, :, None, :] + bias
 
-    def one(stats, rest, xc, mc):
-        module = nnx.merge(graphdef, stats, rest)
-        y = apply(module, xc, mc)
-        return y, nnx.state(module, nnx.BatchStat)
 
-    # State passes through the vmap as an argument so the per-cell modules live in its trace.
-    y, updated = jax.vmap(one, in_axes=(None, None, 0, 0))(stats, rest, x, mask)
-    m = mlp.layers[0].bn.momentum  # every BatchNorm1d here has torch's default momentum 0.1
+def point_conv_first_linear(x_src, pos_src, pos_tgt, idx, kernel, bias) -> jax.Array:
+    """``concat(x_j, pos_j - pos_i) @ kernel + bias`` for every edge: (C, N, F), (C, N, 3),
+    (C, S, 3), (C, S, K') flat indices into the C * N points -> (C, S, K', H)."""
+    f = x_src.shape[-1]
+    proj = point_projection(x_src, pos_src, kernel)
+    return point_messages(proj[None], idx.reshape(1, -1, idx.shape[-1]),
+                          (pos_tgt @ kernel[f:]).reshape(1, -1, kernel.shape[1]),
+                          bias).reshape(idx.shape + (-1,))
 
-    def replay(old, upd):
+
+# ----------------------------------------------------------------------------- object layout
+
+
+class ObjectLayout(NamedTuple):
+    """Where each compacted object row comes from (``object_layout``); all arrays (C,)."""
+
+    slots: jax.Array  # int32 flat index into the (G * O) object slots
+    ok: jax.Array  # bool, a real object (False: bucket padding)
+    cell: jax.Array  # int32 cell of the row; G for padding
+    first: jax.Array  # int32 row of the first object of the row's cell
+    rank: jax.Array  # int32 position of the row inside its cell
+    num_cells: int
+
+
+def object_slots(object_mask: np.ndarray, bucket: int = 64) -> np.ndarray:
+    """Host-side compaction of a batch's real objects into a fixed bucket (``PointNet2(slots=)``).
+
+    Args:
+      object_mask: (G, O) bool, True for real objects.
+      bucket: the number of rows is a multiple of this (few distinct shapes, so few compiles;
+        also a multiple of the device count when the batch is sharded).
+
+    Returns:
+      (C,) int32: flat indices ``g * O + o`` of the real objects in cell-major order, then -1
+      up to C = ``bucket * ceil(count / bucket)`` (at least one bucket).
+    """
+    flat = np.flatnonzero(np.asarray(object_mask, bool).reshape(-1)).astype(np.int32)
+    size = bucket * max(1, -(-flat.size // bucket))
+    return np.concatenate([flat, np.full(size - flat.size, -1, np.int32)])
+
+
+def object_layout(mask: jax.Array, slots: jax.Array | None = None) -> ObjectLayout:
+    """Rows for the real objects of (G, O) cells, each cell's objects consecutive and in order.
+
+    ``slots`` (from ``object_slots``) lists the rows; ``None`` = every slot, real objects first
+    (as many rows as slots: padding then costs arithmetic).
+    """
+    g, o = mask.shape
+    flat = mask.reshape(-1)
+    if slots is None:
+        slots = jnp.argsort(~flat, stable=True).astype(jnp.int32)
+        ok = flat[slots]
+    else:
+        slots = jnp.asarray(slots, jnp.int32)
+        ok = slots >= 0
+        slots = jnp.where(ok, slots, 0)
+        ok = ok & flat[slots]
+    rows = jnp.arange(slots.shape[0], dtype=jnp.int32)
+    cell = jnp.where(ok, slots // o, g).astype(jnp.int32)
+    first = jax.ops.segment_min(rows, cell, num_segments=g + 1)[cell]
+    return ObjectLayout(slots, ok, cell, first, rows - first, g)
+
+
+# ----------------------------------------------------------------------------- MLP over edges, pooled
+
+
+def _normalize(bn, h: jax.Array, mean: jax.Array, var: jax.Array) -> jax.Array:
+    """``BatchNorm1d``'s affine map with per-row statistics: h (B, ..., H), mean / var (B, H)."""
+    shape = mean.shape[:1] + (1,) * (h.ndim - 2) + mean.shape[-1:]
+    dtype = jnp.result_type(h.dtype, bn.weight.get_value().dtype, jnp.float32)
+    inv = lax.rsqrt(var.reshape(shape).astype(dtype) + bn.eps)
+    return (h.astype(dtype) - mean.reshape(shape)) * inv * bn.weight.get_value() + bn.bias.get_value()
+
+
+def _object_moments(h: jax.Array, valid: jax.Array):
+    """Count, mean and sum of squared deviations of each object's valid rows: (B, S, K, H) ->
+    (B,), (B, H), (B, H)."""
+    w = valid[..., None].astype(h.dtype)
+    n = w.sum((1, 2))
+    mean = (w * h).sum((1, 2)) / jnp.maximum(n, 1.0)
+    m2 = (w * jnp.square(h - mean[:, None, None])).sum((1, 2))
+    return n[:, 0], mean, m2
+
+
+def _cell_statistics(bn, moments, layout: ObjectLayout):
+    """Per-cell batch statistics from per-object moments (Chan's parallel combination).
+
+    Steps ``bn``'s running statistics once per non-empty cell, in cell order (the reference calls
+    PointNet once per cell: ``r <- (1 - m) r + m b_c``, unbiased variance), and returns every
+    row's cell (mean, biased variance), (C, H) each.
+    """
+    n, mean, m2 = moments
+    g = layout.num_cells
+    seg = lambda a: jax.ops.segment_sum(a, layout.cell, num_segments=g + 1)
+    nc = seg(n)
+    mc = seg(n[:, None] * mean) / jnp.maximum(nc, 1.0)[:, None]
+    m2c = seg(m2 + n[:, None] * jnp.square(mean - mc[layout.cell]))
+    var = m2c / jnp.maximum(nc, 1.0)[:, None]
+    unbiased = var * (nc / jnp.maximum(nc - 1.0, 1.0))[:, None]
+    m = bn.momentum
+
+    def replay(stat, batch):
         def step(r, inp):
-            u, ok = inp
-            return jnp.where(ok, (1 - m) * r + (u - (1 - m) * old), r), None
+            b, has_rows = inp
+            return jnp.where(has_rows, (1 - m) * r + m * b, r), None
 
-        new, _ = lax.scan(step, old, (upd, cell_valid))
-        return new
+        old = stat.get_value()
+        new, _ = lax.scan(step, old, (batch[:g].astype(old.dtype), nc[:g] > 0))
+        stat.set_value(new)
 
-    nnx.update(mlp, jax.tree.map(replay, stats, updated))
-    return y
+    replay(bn.running_mean, lax.stop_gradient(mc))
+    replay(bn.running_var, lax.stop_gradient(unbiased))
+    return mc[layout.cell], var[layout.cell]
+
+
+def _block_size(c: int, rows_per_object: int) -> int:
+    """Objects per block: ~2**21 values of the widest per-edge tensor stay in cache; divides C."""
+    return math.gcd(c, max(1, 2**21 // rows_per_object))
+
+
+def _pooled_mlp(mlp: MLP, first_rows, inputs, valid: jax.Array, layout: ObjectLayout, train: bool):
+    """``max`` over each object's valid rows of ``mlp`` (Linear -> BatchNorm -> ReLU blocks).
+
+    The rows (B, S, K, H0) are built block by block from ``inputs`` (a tree of (C, ...) arrays)
+    by ``first_rows`` (the first Linear), pooled over K: (C, S, H_last). Exact rewrites, so the
+    result is the plain stack's:
+      * the last BatchNorm (+ ReLU) is monotone per channel (increasing for weight >= 0,
+        decreasing otherwise), so it is applied after the max (of the rows, or their negation
+        for negative weights): the widest tensor is only ever reduced, never normalized;
+      * the rows exist one block of objects at a time (``lax.map``), recomputed in the backward
+        pass (``jax.checkpoint``) instead of stored;
+      * train mode takes batch statistics per cell (the reference calls PointNet per cell) from
+        per-object moments, one pass per BatchNorm; the last one shares the pooling pass.
+    """
+    layers = list(mlp.layers)
+    c = valid.shape[0]
+    bk = _block_size(c, valid.shape[1] * valid.shape[2] * max(l.linear.out_features for l in layers))
+    blocks = lambda tree: jax.tree.map(lambda a: a.reshape((c // bk, bk) + a.shape[1:]), tree)
+    unblock = lambda tree: jax.tree.map(lambda a: a.reshape((c,) + a.shape[2:]), tree)
+
+    def rows(inp, norms, depth):
+        h = first_rows(*inp)
+        for layer, nxt, (mean, var) in zip(layers[:depth], layers[1:depth + 1], norms):
+            h = _normalize(layer.bn, h, mean, var)
+            h = jax.nn.relu(h) if layer.relu else h
+            h = nxt.linear(h)
+        return h
+
+    last, depth = layers[-1], len(layers) - 1
+    if train:
+        norms = []
+        for d in range(depth):
+            body = jax.checkpoint(lambda blk, d=d: _object_moments(rows(blk[0], blk[2], d), blk[1]))
+            moments = unblock(lax.map(body, blocks((inputs, valid, norms))))
+            norms.append(_cell_statistics(layers[d].bn, moments, layout))
+    else:
+        norms = [(jnp.broadcast_to(l.bn.running_mean.get_value(), (c, l.linear.out_features)),
+                  jnp.broadcast_to(l.bn.running_var.get_value(), (c, l.linear.out_features)))
+                 for l in layers]
+    sign = jnp.where(last.bn.weight.get_value() >= 0, 1, -1)
+
+    def pooled(blk):
+        inp, v, nrm = blk
+        h = rows(inp, nrm, depth)
+        s = sign.astype(h.dtype)
+        return max_pool(h * s, v, axis=2) * s, (_object_moments(h, v) if train else None)
+
+    out, moments = unblock(lax.map(jax.checkpoint(pooled), blocks((inputs, valid, norms[:depth]))))
+    if train:
+        norms.append(_cell_statistics(last.bn, moments, layout))
+    out = _normalize(last.bn, out, *norms[depth])
+    return jax.nn.relu(out) if last.relu else out
 
 
 class PointConv(nnx.Module):
@@ -247,49 +377,37 @@ class SetAbstraction(nnx.Module):
         self.point_conv = PointConv(channels, rngs=rngs)
 
     def __call__(
-        self,
-        x: jax.Array,
-        pos: jax.Array,
-        obj_mask: jax.Array,
-        start: jax.Array,
-        *,
-        train: bool,
+        self, x: jax.Array, pos: jax.Array, layout: ObjectLayout, start: jax.Array, *, train: bool
     ) -> tuple[jax.Array, jax.Array]:
-        """One stage for G groups of O objects.
+        """One stage for C compacted objects.
 
         Args:
-          x: (G, O, N, C) point features.
-          pos: (G, O, N, 3) positions.
-          obj_mask: (G, O) bool valid objects (valid objects come first in each group).
-          start: (G, O) int FPS start indices in [0, N).
+          x: (C, N, F) point features; pos: (C, N, 3) positions.
+          layout: the rows' cells (``object_layout``).
+          start: (C,) int FPS start indices in [0, N).
           train: BatchNorm mode.
 
         Returns:
-          x: (G, O, S, C_out) and pos: (G, O, S, 3), S = ceil(ratio * N).
+          x: (C, S, F_out) and pos: (C, S, 3), S = ceil(ratio * N).
         """
-        g, o, n, _ = pos.shape
+        c, n, _ = pos.shape
         s = num_fps_samples(n, self.ratio)
-        flat_pos = pos.reshape(g * o, n, 3)
-        sel = farthest_point_sample(flat_pos, s, start=start.reshape(g * o))
-        pos_t = jnp.take_along_axis(flat_pos, sel[..., None], axis=1)  # (G*O, S, 3)
-        nbr, nbr_valid = radius_neighbors(flat_pos, pos_t, self.radius)
-        k = nbr.shape[-1]
-        pos_t = pos_t.reshape(g, o, s, 3)
-        idx, valid = point_conv_neighbors(
-            nbr.reshape(g, o, s, k), nbr_valid.reshape(g, o, s, k), n
-        )
+        sel = farthest_point_sample(pos, s, start=start)
+        pos_t = jnp.take_along_axis(pos, sel[..., None], axis=1)  # (C, S, 3)
+        nbr, nbr_valid = radius_neighbors(pos, pos_t, self.radius)
+        idx, valid = point_conv_neighbors(nbr, nbr_valid, layout.first, layout.rank, n)
         local_nn = self.point_conv.local_nn
         lin = local_nn.layers[0].linear
-        h = point_conv_first_linear(x, pos, pos_t, idx, lin.kernel.get_value(), lin.bias.get_value())
-        if train:
-            rows = valid & obj_mask[:, :, None, None]  # real edges of real objects
-            apply = lambda mlp, hc, mc: _mlp_rest(mlp, hc, mc, True)
-            h = _per_cell_train(
-                local_nn, apply, h.reshape(g, -1, h.shape[-1]), rows.reshape(g, -1), obj_mask.any(1)
-            ).reshape(h.shape[:-1] + (-1,))
-        else:
-            h = _mlp_rest(local_nn, h, None, False)
-        return max_pool(h, valid, axis=-2), pos_t
+        kernel = lin.kernel.get_value()
+        proj = point_projection(x, pos, kernel)
+        # Each object's rows: its own N points, then the S self-loop sources (often another
+        # object's point), so the blocks of ``_pooled_mlp`` gather only from their own inputs.
+        table = jnp.concatenate([proj.reshape(c, n, -1), proj[idx[..., -1]]], axis=1)
+        local = jnp.concatenate([nbr, jnp.broadcast_to(n + jnp.arange(s, dtype=jnp.int32)[:, None], (c, s, 1))], -1)
+        target = pos_t @ kernel[x.shape[-1]:]
+        messages = lambda t, i, p: point_messages(t, i, p, lin.bias.get_value())
+        valid = valid & layout.ok[:, None, None]
+        return _pooled_mlp(local_nn, messages, (table, local, target), valid, layout, train), pos_t
 
 
 class GlobalAbstraction(nnx.Module):
@@ -298,18 +416,11 @@ class GlobalAbstraction(nnx.Module):
     def __init__(self, channels: Sequence[int], *, rngs: nnx.Rngs):
         self.mlp = MLP(channels, final_relu=True, rngs=rngs)
 
-    def __call__(self, x: jax.Array, pos: jax.Array, obj_mask: jax.Array, *, train: bool) -> jax.Array:
-        """(G, O, S, C), (G, O, S, 3), (G, O) -> (G, O, C_out)."""
-        h = jnp.concatenate([x, pos], axis=-1)
-        if train:
-            g, o, s, c = h.shape
-            rows = jnp.broadcast_to(obj_mask[:, :, None], (g, o, s))
-            apply = lambda mlp, hc, mc: mlp(hc, mask=mc, train=True)
-            h = _per_cell_train(self.mlp, apply, h.reshape(g, -1, c), rows.reshape(g, -1), obj_mask.any(1))
-            h = h.reshape(g, o, s, -1)
-        else:
-            h = self.mlp(h)
-        return max_pool(h, axis=-2)
+    def __call__(self, x: jax.Array, pos: jax.Array, layout: ObjectLayout, *, train: bool) -> jax.Array:
+        """(C, S, F), (C, S, 3) -> (C, F_out)."""
+        h = self.mlp.layers[0].linear(jnp.concatenate([x, pos], axis=-1))[:, None]  # (C, 1, S, H)
+        valid = jnp.broadcast_to(layout.ok[:, None, None], h.shape[:-1])
+        return _pooled_mlp(self.mlp, lambda h: h, (h,), valid, layout, train)[:, 0]
 
 
 def random_fps_start(key: jax.Array, object_shape: tuple[int, ...], num_points: int, ratio: float = 0.5):
@@ -347,10 +458,13 @@ class PointNet2(nnx.Module):
     ``(G, O, P, 3)`` — G cells of O objects, each cell one reference call. Groups matter for two
     things: the PointConv self-loop quirk (see ``point_conv_neighbors``) numbers points across the
     objects of a group, and in train mode BatchNorm statistics are taken per group with running
-    statistics stepped once per group in order (see ``_per_cell_train``). Padded objects
+    statistics stepped once per group in order (see ``_cell_statistics``). Padded objects
     (``object_mask`` False; they must hold finite values) affect neither valid outputs nor
-    statistics; valid objects are moved to the front of their group first, so holes in the mask are
-    fine. Outputs of padded objects are zero.
+    statistics; holes in the mask are fine. Outputs of padded objects are zero.
+
+    Compaction: the network runs on a flat list of object rows (``object_layout``). With
+    ``slots`` (``object_slots`` on the host: the real objects, rounded up to a bucket) padded
+    objects cost no arithmetic; without, every slot is a row.
 
     Train-mode BatchNorm is the reference's, not an approximation: per-cell batch statistics (over
     the real edges of a cell's objects in the SA stages, over its real sampled points in ``ga``)
@@ -379,6 +493,7 @@ class PointNet2(nnx.Module):
         *,
         object_mask: jax.Array | None = None,
         fps_start: jax.Array | None = None,
+        slots: jax.Array | None = None,
         train: bool = False,
         rng: jax.Array | None = None,
     ) -> dict[str, jax.Array]:
@@ -391,6 +506,7 @@ class PointNet2(nnx.Module):
           fps_start: (3, M) or (3, G, O) int FPS start per stage, row l in [0, N_l) with
             N = P, ceil(P/2), ceil(P/4) (``random_fps_start`` draws them as the reference does);
             None = start at point 0 in every stage.
+          slots: (C,) int rows to compute, from ``object_slots(object_mask)``; None = all slots.
           train: BatchNorm uses per-group batch statistics and updates its running statistics.
           rng: unused (no dropout); accepted for the common call signature.
 
@@ -406,20 +522,14 @@ class PointNet2(nnx.Module):
         g, o, p, _ = xyz.shape
         mask = jnp.ones((g, o), bool) if object_mask is None else object_mask.reshape(g, o)
         if fps_start is None:
-            starts = jnp.zeros((3, g, o), jnp.int32)
+            starts = jnp.zeros((3, g * o), jnp.int32)
         else:
-            starts = jnp.asarray(fps_start, jnp.int32).reshape(3, g, o)
-
-        # Valid objects first (stable), so group-global point numbering is the reference's.
-        order = jnp.argsort(~mask, axis=1, stable=True)
-        take = lambda a: jnp.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
-        xyz, rgb, mask = take(xyz), take(rgb), take(mask)
-        starts = jax.vmap(take)(starts)
-
-        x, pos = rgb, xyz
-        for sa, start in zip((self.sa1, self.sa2, self.sa3), starts):
-            x, pos = sa(x, pos, mask, start, train=train)
-        f0 = self.ga(x, pos, mask, train=train)
+            starts = jnp.asarray(fps_start, jnp.int32).reshape(3, g * o)
+        layout = object_layout(mask, slots)
+        x, pos = rgb.reshape(g * o, p, 3)[layout.slots], xyz.reshape(g * o, p, 3)[layout.slots]
+        for sa, start in zip((self.sa1, self.sa2, self.sa3), starts[:, layout.slots]):
+            x, pos = sa(x, pos, layout, start, train=train)
+        f0 = self.ga(x, pos, layout, train=train)
         f1 = jax.nn.relu(self.lin1(f0))
         f2 = jax.nn.relu(self.lin2(f1))
         out = {
@@ -429,11 +539,9 @@ class PointNet2(nnx.Module):
             "class_logits": self.class_classifier(f2),
             "color_logits": self.color_classifier(f2),
         }
-        inv = jnp.argsort(order, axis=1)
-        valid = mask[..., None]
-        out = {
-            k: jnp.take_along_axis(jnp.where(valid, v, 0), inv[..., None], axis=1) for k, v in out.items()
-        }
+        rows = jnp.where(layout.ok, layout.slots, g * o)  # padding rows are dropped
+        out = {k: jnp.zeros((g * o,) + v.shape[1:], v.dtype).at[rows].set(v, mode="drop").reshape(g, o, -1)
+               for k, v in out.items()}
         if not grouped:
             out = {k: v[0] for k, v in out.items()}
         return out
@@ -441,13 +549,18 @@ class PointNet2(nnx.Module):
 
 __all__ = [
     "GlobalAbstraction",
+    "ObjectLayout",
     "PointConv",
     "PointNet2",
     "SetAbstraction",
     "farthest_point_sample",
     "num_fps_samples",
+    "object_layout",
+    "object_slots",
     "point_conv_first_linear",
     "point_conv_neighbors",
+    "point_messages",
+    "point_projection",
     "radius_neighbors",
     "random_fps_start",
 ]

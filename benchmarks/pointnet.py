@@ -1,0 +1,133 @@
+"""PointNet++ over a batch of cells: forward and forward+backward time against the matmul peak.
+
+The batch is the coarse stage's: G cells x O = 28 object slots x P = 256 points, the real objects
+per cell drawn uniformly from 6..28 (mean 17, the synthetic city's), points of mixed spread
+(``tests/test_pointnet.py``'s objects). Measured, jitted, median of ``--reps`` after a warm-up:
+
+  eval_fwd        inference (running BatchNorm statistics), the frozen-PointNet / evaluation case
+  train_fwd       train-mode BatchNorm (per-cell batch statistics), forward only
+  train_fwd_bwd   value and gradient of ``sum(features2)`` w.r.t. every parameter, train mode:
+                  what a coarse training step with PointNet++ fine-tuned does
+
+each ``compact`` (``slots=object_slots(mask)``: padded objects cost nothing) and ``padded``
+(every slot computed, as before the compaction). GFLOP counts the real objects' matmuls
+(``flops_per_object``; XLA's cost analysis counts a loop body once, so it cannot be used here);
+fwd+bwd counts 3x the forward. The peak is the faster of XLA's and torch's 4096^2 fp32 matmul in
+the same run (``train_step.matmul_peak``).
+
+Usage:
+  python -m benchmarks.pointnet --json benchmarks/results/pointnet.json
+  python -m benchmarks.pointnet --cells 8 --reps 1      # quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+from benchmarks.train_step import loadavg, matmul_peak, versions
+
+CHANNELS = ((256, 6, 32, 64), (128, 67, 128, 128), (64, 131, 256, 256))  # (N, F_in, H1, H2)
+K = 33  # 32 radius neighbours + the self-loop
+
+
+def flops_per_object(points: int = 256) -> float:
+    """Matmul FLOPs of one object's forward (sa1 ~17, sa2 ~71, sa3 ~143, ga ~42 MFLOP at P=256)."""
+    total, n = 0.0, points
+    for _, f_in, h1, h2 in CHANNELS:
+        s = -(-n // 2)
+        total += 2 * (n * f_in * h1 + s * 3 * h1 + s * K * h1 * h2)
+        n = s
+    total += 2 * n * (259 * 512 + 512 * 1024)  # ga on the last stage's points
+    total += 2 * (1024 * 512 + 512 * 256 + 256 * 30)  # lin1, lin2, heads
+    return total
+
+
+def batch(cells: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    o, p = 28, 256
+    counts = rng.integers(6, o + 1, cells)
+    mask = np.arange(o)[None] < counts[:, None]
+    centres = rng.uniform(-0.5, 0.5, (cells, o, 1, 3))
+    spread = rng.choice([0.05, 0.3, 0.6], size=(cells, o, 1, 1))
+    xyz = (centres + spread * rng.uniform(-1, 1, (cells, o, p, 3))).astype(np.float32)
+    rgb = rng.uniform(0, 1, (cells, o, p, 3)).astype(np.float32)
+    return xyz, rgb, mask
+
+
+def measure(cells: int, reps: int, cases) -> list[dict]:
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from mambaplace_jax.nn.pointnet import PointNet2, object_slots
+
+    xyz, rgb, mask = batch(cells)
+    model = PointNet2(rngs=nnx.Rngs(0))
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    args = [jnp.asarray(a) for a in (xyz, rgb, mask)]
+
+    def features(params, rest, xyz, rgb, mask, slots, train):
+        m = nnx.merge(graphdef, params, rest, copy=True)
+        return m(xyz, rgb, object_mask=mask, slots=slots, train=train)["features2"].sum()
+
+    fns = {
+        "eval_fwd": lambda p, r, *a: features(p, r, *a, False),
+        "train_fwd": lambda p, r, *a: features(p, r, *a, True),
+        "train_fwd_bwd": lambda p, r, *a: jax.value_and_grad(
+            lambda p: features(p, r, *a, True))(p),
+    }
+    rows = []
+    for layout in ("compact", "padded"):
+        slots = jnp.asarray(object_slots(mask)) if layout == "compact" else None
+        for case in cases:
+            t0 = time.perf_counter()
+            step = jax.jit(fns[case]).lower(params, rest, *args, slots).compile()
+            compile_s = time.perf_counter() - t0
+            jax.block_until_ready(step(params, rest, *args, slots))
+            times = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                jax.block_until_ready(step(params, rest, *args, slots))
+                times.append(time.perf_counter() - t0)
+            gflop = flops_per_object() * int(mask.sum()) / 1e9 * (3 if case.endswith("bwd") else 1)
+            sec = statistics.median(times)
+            rows.append({"case": case, "layout": layout, "cells": cells, "objects": int(mask.sum()),
+                         "rows": int(slots.shape[0]) if slots is not None else mask.size,
+                         "seconds": sec, "compile_s": compile_s, "gflop": gflop,
+                         "gflop_per_s": gflop / sec, "loadavg": loadavg()})
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cells", type=int, default=64)
+    p.add_argument("--reps", type=int, default=3)
+    p.add_argument("--cases", default="eval_fwd,train_fwd,train_fwd_bwd")
+    p.add_argument("--json", default=None, help="write {info, rows} here")
+    a = p.parse_args(argv)
+    info = {"versions": versions(), "loadavg_before": loadavg(),
+            "flops_per_object": flops_per_object()}
+    peak = matmul_peak(4096)
+    print(json.dumps({"matmul_peak": peak}), flush=True)
+    rows = measure(a.cells, a.reps, a.cases.split(","))
+    for r in rows:
+        r["pct_of_matmul_peak"] = 100.0 * r["gflop_per_s"] / peak["peak_gflop_per_s"]
+    info.update(matmul_peak=peak, loadavg_after=loadavg())
+    print("| case | layout | rows | s | GFLOP/s | % peak |\n|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['case']} | {r['layout']} | {r['rows']} | {r['seconds']:.2f} | "
+              f"{r['gflop_per_s']:.1f} | {r['pct_of_matmul_peak']:.1f} |")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"info": info, "rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
