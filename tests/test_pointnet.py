@@ -397,3 +397,32 @@ def test_train_step_gradients_finite():
     assert len(g) == 40 and all(np.isfinite(np.asarray(a)).all() for a in g)
     assert all(np.abs(np.asarray(a)).sum() > 0 for a in g)
     assert all(not np.allclose(a, b) for a, b in zip(before, _jax_bn_stats(model)))
+
+
+@pytest.mark.parametrize("train", [False, True], ids=["eval", "train"])
+def test_compacted_slots_equal_every_slot(train):
+    """``object_slots`` (padding left out, rows rounded up to a bucket) changes no output or
+    statistic; a real object missing from the slots turns every output into NaN."""
+    g, o, p = 3, 4, 32
+    xyz, rgb = _objects(g * o, p, seed=11)
+    xyz, rgb = xyz.reshape(g, o, p, 3), rgb.reshape(g, o, p, 3)
+    mask = np.array([[True, False, True, True], [False, False, False, False], [True, True, False, True]])
+    starts = np.asarray(pn.random_fps_start(jax.random.key(2), (g, o), p))
+    slots = pn.object_slots(mask, bucket=4)
+    assert slots.tolist() == [0, 2, 3, 8, 9, 11, -1, -1]
+    outs, stats = [], []
+    for s in (None, slots):
+        model = _make_model()
+        outs.append(_jit_slots(model, *map(jnp.asarray, (xyz, rgb, mask, starts)), s, train=train))
+        stats.append(_jax_bn_stats(model))
+    for k in outs[0]:
+        np.testing.assert_allclose(np.asarray(outs[1][k]), np.asarray(outs[0][k]), rtol=1e-6, atol=1e-6, err_msg=k)
+    for a, b in zip(*stats):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    lost = _jit_slots(_make_model(), *map(jnp.asarray, (xyz, rgb, mask, starts)), slots[1:], train=train)
+    assert np.isnan(np.asarray(lost["features2"])).all()
+
+
+@nnx.jit(static_argnames="train")
+def _jit_slots(model, xyz, rgb, mask, starts, slots, train):
+    return model(xyz, rgb, object_mask=mask, fps_start=starts, slots=slots, train=train)

@@ -316,3 +316,27 @@ def test_training_steps_make_no_implicit_host_to_device_transfer(tiny_city, tmp_
     config.data.dir = str(tiny_city)
     with pytest.raises(Exception, match="(?i)disallowed host-to-device"):
         loop.train_and_evaluate(config, str(tmp_path / "w"), "coarse", log=lambda *_: None)
+
+
+def test_coarse_run_with_pointnet_compacts_its_objects(tiny_city, tmp_path, monkeypatch):
+    """A coarse run whose class feature comes from PointNet++ feeds it ``object_slots``: the real
+    objects of each batch, rounded up to a bucket, and never a padded one."""
+    from mambaplace_jax.models import object_encoder
+
+    seen = []
+    real = object_encoder.slots_transform
+
+    def spy(*args, **kw):
+        add = real(*args, **kw)
+        return None if add is None else (lambda b: seen.append(add(b)) or seen[-1])
+
+    monkeypatch.setattr(loop, "slots_transform", spy)
+    config = _tiny(**{"train.max_steps": 2, "data.prefetch": 0, "model.class_embed": False})
+    config.data.dir = str(tiny_city)
+    loop.train_and_evaluate(config, str(tmp_path / "w"), "coarse")
+    assert len(seen) == 2
+    for b in seen:
+        rows = b["object_mask"] & b["valid"][:, None]
+        slots = b["object_slots"]
+        assert slots.size % 64 == 0 and slots.size - rows.sum() < 64
+        assert (slots[: rows.sum()] == np.flatnonzero(rows)).all() and (slots[rows.sum():] == -1).all()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Optional
 
 import jax
@@ -11,6 +12,7 @@ from mambaplace_jax.data import batching, text
 from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.eval import metrics
 from mambaplace_jax.models import merge
+from mambaplace_jax.models.object_encoder import slots_transform
 from mambaplace_jax.parallel import data_mesh, shard_batch
 
 
@@ -57,7 +59,9 @@ def embed_cells(enc: Encoder, data: SplitData, config, *, seed: int = 0) -> np.n
     mesh = data_mesh(bs)
     it = batching.BatchIterator(data, "cells", bs, seed=seed, num_points=config.data.num_points,
                                 max_objects=config.data.max_objects_coarse)
-    return np.concatenate([enc.encode_cells(b, mesh)[b["valid"]] for b in _iterate(it, None)])
+    return np.concatenate([enc.encode_cells(b, mesh)[b["valid"]]
+                           for b in _iterate(it, slots_transform(config.model, "coarse",
+                                                                 bucket=math.lcm(64, mesh.size)))])
 
 
 def embed_texts(enc: Encoder, data: SplitData, config, tokenizer, poses: np.ndarray, *,

@@ -23,11 +23,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from mambaplace_jax.data.scene import CLASSES, KNOWN_CLASSES
 from mambaplace_jax.nn.mlp import MLP
-from mambaplace_jax.nn.pointnet import PointNet2, random_fps_start
+from mambaplace_jax.nn.pointnet import PointNet2, object_slots, random_fps_start
 
 from .common import l2_normalize
 from .config import OBJECT_FEATURES, ModelConfig
@@ -35,6 +36,31 @@ from .config import OBJECT_FEATURES, ModelConfig
 POINTNET_DIM = 256  # PointNet2 features2
 # CLASSES index -> the reference's class_embedding row (alphabetical known classes from 1).
 CLASS_EMBED_INDEX = jnp.array([KNOWN_CLASSES.index(c) + 1 for c in CLASSES], jnp.int32)
+
+
+def runs_pointnet(cfg: ModelConfig) -> bool:
+    """Whether the object encoder of ``cfg`` encodes points with PointNet++."""
+    return "class" in cfg.object_features and not cfg.class_embed
+
+
+def slots_transform(cfg: ModelConfig, stage: str, bucket: int = 64):
+    """Host-side batch transform adding ``object_slots`` (``nn.pointnet.object_slots``): the
+    batch's real objects of valid samples (the model's ``object_rows``) compacted into a multiple
+    of ``bucket`` rows, so padded slots cost PointNet++ no arithmetic (one compile per bucket).
+
+    None when the model runs no PointNet++, or when every slot is a PointNet row (the fine stage
+    with ``reference_quirks``). Only for batches that are whole (not one process's rows of a
+    multi-process batch: the slots index the batch they were computed on)."""
+    if stage == "pointnet" or not runs_pointnet(cfg) or (stage == "fine" and cfg.reference_quirks):
+        return None
+
+    def add(batch: dict) -> dict:
+        rows = np.asarray(batch["object_mask"], bool)
+        if "valid" in batch:
+            rows = rows & np.asarray(batch["valid"], bool)[:, None]
+        return {**batch, "object_slots": object_slots(rows, bucket)}
+
+    return add
 
 
 class ObjectEncoder(nnx.Module):
@@ -68,7 +94,8 @@ class ObjectEncoder(nnx.Module):
 
         Args:
           batch: ``xyz``, ``rgb`` (B, M, P, 3); ``object_color``, ``object_center`` (B, M, 3);
-            ``object_num_points`` (B, M) raw counts; ``object_label`` (B, M) with ``class_embed``.
+            ``object_num_points`` (B, M) raw counts; ``object_label`` (B, M) with ``class_embed``;
+            optional ``object_slots`` (C,), the PointNet++ rows (``slots_transform``).
           object_mask: (B, M) bool, the slots that count as objects: PointNet runs on them (the
             others get zero PointNet features) and, in train mode, only they enter the BatchNorm
             statistics. Outputs of the other slots are finite but meaningless.
@@ -90,7 +117,7 @@ class ObjectEncoder(nnx.Module):
             if rng is not None and cfg.fps_random_start:
                 start = random_fps_start(rng, xyz.shape[:2], xyz.shape[2])
             f2 = self.pointnet(xyz, rgb, object_mask=object_mask, fps_start=start,
-                               train=train)["features2"]
+                               slots=batch.get("object_slots"), train=train)["features2"]
             feats.append(self.mlp_pointnet(f2, mask=object_mask, train=train))
         if "color" in self.features:
             feats.append(self.color_encoder(batch["object_color"], mask=object_mask, train=train))

@@ -507,6 +507,7 @@ class PointNet2(nnx.Module):
             N = P, ceil(P/2), ceil(P/4) (``random_fps_start`` draws them as the reference does);
             None = start at point 0 in every stage.
           slots: (C,) int rows to compute, from ``object_slots(object_mask)``; None = all slots.
+            Every output is NaN when a real object is missing from them.
           train: BatchNorm uses per-group batch statistics and updates its running statistics.
           rng: unused (no dropout); accepted for the common call signature.
 
@@ -542,6 +543,10 @@ class PointNet2(nnx.Module):
         rows = jnp.where(layout.ok, layout.slots, g * o)  # padding rows are dropped
         out = {k: jnp.zeros((g * o,) + v.shape[1:], v.dtype).at[rows].set(v, mode="drop").reshape(g, o, -1)
                for k, v in out.items()}
+        if slots is not None:  # a real object left out of the slots poisons the batch, loudly
+            covered = jnp.zeros((g * o,), bool).at[rows].set(True, mode="drop").reshape(g, o)
+            lost = jnp.any(mask & ~covered)
+            out = {k: jnp.where(lost, jnp.nan, v) for k, v in out.items()}
         if not grouped:
             out = {k: v[0] for k, v in out.items()}
         return out

@@ -6,6 +6,7 @@ What it writes is the work-dir layout of ``mambaplace_jax.workdir``.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import signal
 import threading
@@ -30,6 +31,7 @@ from mambaplace_jax.eval import embed
 from mambaplace_jax.eval import metrics as embed_metrics
 from mambaplace_jax.files import write_atomic
 from mambaplace_jax.models import STAGES, split_model
+from mambaplace_jax.models.object_encoder import slots_transform
 from mambaplace_jax.parallel import (any_process, data_mesh, fetch, is_primary, local,
                                      process_rows, replicate, shard_batch)
 from mambaplace_jax.train import steps
@@ -293,14 +295,17 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
     metrics_log = MetricsLog(workdir, enabled=is_primary())
     validator = Validator(stage, graphdef, val_data, config, tokenizer, features,
                           train=train_data if stage == "coarse" else None)
+    processes = jax.process_count()
     source = batching.Prefetch(it, depth=config.data.prefetch) if config.data.prefetch else it
+    # PointNet++ skips padded objects; slots index a whole batch, so not with several processes.
+    add_slots = (slots_transform(config.model, stage, bucket=math.lcm(64, mesh.devices.size))
+                 if processes == 1 else None)
     log(f"training {config.model.family} {stage} on {data_dir} -> {workdir} "
         f"({total} steps, batch {tc.batch_size}, {mesh.devices.size} device(s))")
     val_metrics: dict[str, float] = {}
     step = int(fetch(state.step))
     bar = tqdm(total=total, initial=step, desc=f"{stage}", unit="step", dynamic_ncols=True,
                disable=None if is_primary() else True)
-    processes = jax.process_count()
     t_last, n_last = time.perf_counter(), 0
 
     lower_lr = f"lower {config_keys.flag(config_keys.stage_key(stage, 'learning_rate'))} and --resume"
@@ -332,6 +337,8 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
                 batch = next(source)
                 if features is not None:
                     batch = features(batch)
+                if add_slots is not None:
+                    batch = add_slots(batch)
                 # The hot path never waits on the device nor copies to it implicitly: the batch
                 # goes over explicitly, the loss is checked on the device (read when used).
                 global_batch = shard_batch(batch, mesh)
