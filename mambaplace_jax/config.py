@@ -121,6 +121,10 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
             object_order="stored",
         )),
         pointnet_checkpoint="",  # a work dir of `--stage pointnet`; empty: PointNet from scratch
+        # PointNet++ not trained in the coarse / fine stages: no gradient, eval-mode BatchNorm
+        # (statistics fixed), FPS from point 0; its coarse training features are computed once
+        # and cached (models/pointnet_cache.py). Meant with pointnet_checkpoint.
+        pointnet_freeze=False,
         keep_checkpoints=2,
         log_every=1 if tiny else 10,
         max_steps=-1,  # >0: stop after this many steps (tests, quick runs)
@@ -247,7 +251,7 @@ _NUMBER = {  # key -> (lower bound, bound included, upper bound or None, bound i
 }
 _BOOL = ("model.reference_quirks", "model.fps_random_start", "model.class_embed",
          "model.text.tam_mamba", "model.text.tam_residual_attention", "model.cell.pcm_residual",
-         "train.coarse.shuffle_hints", "train.coarse.flip_poses")
+         "train.coarse.shuffle_hints", "train.coarse.flip_poses", "train.pointnet_freeze")
 _STRING = ("data.dir", "data.cache_dir", "model.text.t5_dir", "train.pointnet_checkpoint")
 
 

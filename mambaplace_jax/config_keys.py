@@ -15,6 +15,7 @@ COARSE_EMBED_DIM = "model.coarse_embed_dim"
 MAMBA2_HEADDIM = "model.mamba2.headdim"
 MAMBA2_EXPAND = "model.mamba2.expand"
 POINTNET_CHECKPOINT = "train.pointnet_checkpoint"
+POINTNET_FREEZE = "train.pointnet_freeze"
 TOP_K = "eval.top_k"
 # Per-stage keys: stage_key(stage, name) for each training stage.
 STAGE_KEYS = ("epochs", "learning_rate")

@@ -18,6 +18,7 @@ checkpoint that does not fit into a one-line ``UserError``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -77,7 +78,11 @@ def model_item(params, rest) -> dict:
 # ----------------------------------------------------------------------------- models
 
 def build_stage_model(config, stage: str, vocab_size: int) -> nnx.Module:
+    """The model of ``stage``; ``train.pointnet_freeze`` (absent in older work dirs: False)
+    freezes its PointNet++ (``ModelConfig.pointnet_frozen``)."""
     cfg = ModelConfig.from_config(config.model, vocab_size=vocab_size)
+    frozen = bool(config.get("train", {}).get("pointnet_freeze", False))
+    cfg = dataclasses.replace(cfg, pointnet_frozen=frozen)
     return build_model(cfg, stage, rngs=nnx.Rngs(config.seed))
 
 
@@ -152,6 +157,23 @@ def hint_features(config):
     from mambaplace_jax.text.feature_cache import HintFeatures
 
     return HintFeatures(t5_cache(config), text.all_hint_sentences())
+
+
+def pointnet_features(config, pointnet, data, dataset_dir: str | os.PathLike, *, log=print):
+    """The frozen-PointNet++ batch transform (``models.pointnet_cache.ObjectPointNetFeatures``)
+    over the objects of ``data`` (a ``SplitData`` loaded from ``dataset_dir``), with the features
+    read from, or computed once into, ``<cache dir>/pointnet-features``; logs which."""
+    from mambaplace_jax.models import pointnet_cache
+
+    cache = pointnet_cache.PointNetFeatureCache(
+        default_cache_dir(config) / "pointnet-features", pointnet, data, dataset_dir,
+        num_points=config.data.num_points, seed=config.seed,
+        color="color" in config.model.object_features)
+    features = cache.features()
+    how = "read" if cache.hit else f"computed for {cache.num_computed} objects"
+    log(f"frozen PointNet++ features of the {data.split} split: {how} in {cache.seconds:.1f} s "
+        f"({cache.path})")
+    return pointnet_cache.ObjectPointNetFeatures(features)
 
 
 def read_family(workdir: str | os.PathLike) -> Optional[str]:

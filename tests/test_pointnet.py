@@ -415,10 +415,11 @@ def test_compacted_slots_equal_every_slot(train):
         model = _make_model()
         outs.append(_jit_slots(model, *map(jnp.asarray, (xyz, rgb, mask, starts)), s, train=train))
         stats.append(_jax_bn_stats(model))
+    # Only the rounding differs (other block sizes): the composite-module tolerance.
     for k in outs[0]:
-        np.testing.assert_allclose(np.asarray(outs[1][k]), np.asarray(outs[0][k]), rtol=1e-6, atol=1e-6, err_msg=k)
+        np.testing.assert_allclose(np.asarray(outs[1][k]), np.asarray(outs[0][k]), rtol=1e-4, atol=1e-4, err_msg=k)
     for a, b in zip(*stats):
-        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
     lost = _jit_slots(_make_model(), *map(jnp.asarray, (xyz, rgb, mask, starts)), slots[1:], train=train)
     assert np.isnan(np.asarray(lost["features2"])).all()
 

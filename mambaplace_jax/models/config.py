@@ -88,6 +88,9 @@ class ModelConfig:
     num_points_std: float = 2516.8905096993817
     fps_random_start: bool = True
     class_embed: bool = False  # the reference's --class_embed: class feature from the label
+    # PointNet++ frozen: eval mode, no gradient (object_encoder.frozen_pointnet_features). Set
+    # from the config's train.pointnet_freeze by workdir.build_stage_model, not from `model`.
+    pointnet_frozen: bool = False
     num_classes: int = 22
     num_colors: int = 8
     text: TextConfig = TextConfig()

@@ -17,9 +17,16 @@ their checkpoint keys); ``class_embedding`` is built only with ``class_embed`` a
 unused ``color_embedding`` never. ``mlp_merge`` is always built, as in the reference.
 ``class_embed`` reads the object's label instead of its points: it is what makes CPU training
 fast (PointNet++ dominates the cost), at the price of using ground-truth classes for the map.
+
+A frozen PointNet++ (``pointnet_frozen``, the config's ``train.pointnet_freeze``) gets no
+gradient and runs in eval mode (``frozen_pointnet_features``), so its features are a fixed
+function of each object; the coarse training batches then carry them precomputed as
+``object_pointnet`` (``models.pointnet_cache``) and PointNet++ does not run at all.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -43,15 +50,19 @@ def runs_pointnet(cfg: ModelConfig) -> bool:
     return "class" in cfg.object_features and not cfg.class_embed
 
 
-def slots_transform(cfg: ModelConfig, stage: str, bucket: int = 64):
+def slots_transform(cfg: ModelConfig, stage: str, bucket: int = 64, *,
+                    pointnet_cached: bool = False):
     """Host-side batch transform adding ``object_slots`` (``nn.pointnet.object_slots``): the
     batch's real objects of valid samples (the model's ``object_rows``) compacted into a multiple
     of ``bucket`` rows, so padded slots cost PointNet++ no arithmetic (one compile per bucket).
 
-    None when the model runs no PointNet++, or when every slot is a PointNet row (the fine stage
-    with ``reference_quirks``). Only for batches that are whole (not one process's rows of a
-    multi-process batch: the slots index the batch they were computed on)."""
-    if stage == "pointnet" or not runs_pointnet(cfg) or (stage == "fine" and cfg.reference_quirks):
+    None when the model runs no PointNet++, when every slot is a PointNet row (the fine stage
+    with ``reference_quirks``), or with ``pointnet_cached`` (the batches carry the frozen
+    features as ``object_pointnet``, so PointNet++ does not run). Only for batches that are whole
+    (not one process's rows of a multi-process batch: the slots index the batch they were
+    computed on)."""
+    if (stage == "pointnet" or not runs_pointnet(cfg) or pointnet_cached
+            or (stage == "fine" and cfg.reference_quirks)):
         return None
 
     def add(batch: dict) -> dict:
@@ -61,6 +72,33 @@ def slots_transform(cfg: ModelConfig, stage: str, bucket: int = 64):
         return {**batch, "object_slots": object_slots(rows, bucket)}
 
     return add
+
+
+def frozen_pointnet_features(pointnet: PointNet2, xyz: jax.Array, rgb: jax.Array, *,
+                             object_mask: jax.Array | None = None,
+                             slots: jax.Array | None = None) -> jax.Array:
+    """``features2`` of a frozen PointNet++: a fixed function of each object's points.
+
+    Eval mode (running BatchNorm statistics, which therefore never move), FPS from point 0, no
+    gradient (``stop_gradient``), and each object its own PointNet group. The last differs from
+    the unfrozen path, which runs a cell's objects as one group: there the PointConv self-loop
+    (``nn.pointnet.point_conv_neighbors``) of an object's sampled point borrows a point of an
+    earlier object of the cell, so even eval-mode features depend on the cell an object is shown
+    in and its place there. As its own group, an object is treated as the reference treats the
+    first object of a cell, and its features can be computed once (``models.pointnet_cache``).
+
+    Args:
+      xyz, rgb: (..., P, 3). object_mask: (...) bool, the objects to compute (others get zeros);
+        None = all. slots: ``object_slots`` of ``object_mask`` (flat indices over ``...``).
+    Returns:
+      (..., 256).
+    """
+    lead, p = xyz.shape[:-2], xyz.shape[-2]
+    n = math.prod(lead)
+    mask = None if object_mask is None else object_mask.reshape(n, 1)
+    f2 = pointnet(xyz.reshape(n, 1, p, 3), rgb.reshape(n, 1, p, 3), object_mask=mask,
+                  slots=slots, train=False)["features2"]
+    return jax.lax.stop_gradient(f2.reshape(lead + f2.shape[-1:]))
 
 
 class ObjectEncoder(nnx.Module):
@@ -95,13 +133,18 @@ class ObjectEncoder(nnx.Module):
         Args:
           batch: ``xyz``, ``rgb`` (B, M, P, 3); ``object_color``, ``object_center`` (B, M, 3);
             ``object_num_points`` (B, M) raw counts; ``object_label`` (B, M) with ``class_embed``;
-            optional ``object_slots`` (C,), the PointNet++ rows (``slots_transform``).
+            optional ``object_slots`` (C,), the PointNet++ rows (``slots_transform``);
+            optional ``object_pointnet`` (B, M, 256), the frozen PointNet++ features
+            (``pointnet_cache.ObjectPointNetFeatures``; only with ``pointnet_frozen``), used
+            instead of running PointNet++.
           object_mask: (B, M) bool, the slots that count as objects: PointNet runs on them (the
             others get zero PointNet features) and, in train mode, only they enter the BatchNorm
             statistics. Outputs of the other slots are finite but meaningless.
-          train: BatchNorm batch statistics (PointNet: per cell, as the reference).
+          train: BatchNorm batch statistics (PointNet: per cell, as the reference; a frozen
+            PointNet++ stays in eval mode).
           rng: when given and ``fps_random_start``, the PointNet FPS start points are drawn from
-            it (the reference's ``random_start=True``); otherwise FPS starts at point 0.
+            it (the reference's ``random_start=True``); otherwise, and always with
+            ``pointnet_frozen``, FPS starts at point 0.
 
         Returns:
           (B, M, D), not normalized (the reference's ``embeddings``).
@@ -111,13 +154,24 @@ class ObjectEncoder(nnx.Module):
         if self.class_embedding is not None:
             feats.append(self.class_embedding(CLASS_EMBED_INDEX[batch["object_label"]]))
         elif "class" in self.features:
-            xyz = batch["xyz"]
-            rgb = batch["rgb"] if "color" in self.features else jnp.zeros_like(batch["rgb"])
-            start = None
-            if rng is not None and cfg.fps_random_start:
-                start = random_fps_start(rng, xyz.shape[:2], xyz.shape[2])
-            f2 = self.pointnet(xyz, rgb, object_mask=object_mask, fps_start=start,
-                               slots=batch.get("object_slots"), train=train)["features2"]
+            if "object_pointnet" in batch:
+                if not cfg.pointnet_frozen:
+                    raise ValueError("batch['object_pointnet'] (cached PointNet++ features) is "
+                                     "only for a frozen PointNet++ (train.pointnet_freeze)")
+                f2 = batch["object_pointnet"]
+            else:
+                xyz = batch["xyz"]
+                rgb = batch["rgb"] if "color" in self.features else jnp.zeros_like(batch["rgb"])
+                slots = batch.get("object_slots")
+                if cfg.pointnet_frozen:
+                    f2 = frozen_pointnet_features(self.pointnet, xyz, rgb,
+                                                  object_mask=object_mask, slots=slots)
+                else:
+                    start = None
+                    if rng is not None and cfg.fps_random_start:
+                        start = random_fps_start(rng, xyz.shape[:2], xyz.shape[2])
+                    f2 = self.pointnet(xyz, rgb, object_mask=object_mask, fps_start=start,
+                                       slots=slots, train=train)["features2"]
             feats.append(self.mlp_pointnet(f2, mask=object_mask, train=train))
         if "color" in self.features:
             feats.append(self.color_encoder(batch["object_color"], mask=object_mask, train=train))

@@ -302,9 +302,13 @@ def _cell_statistics(bn, moments, layout: ObjectLayout):
     return mc[layout.cell], var[layout.cell]
 
 
-def _block_size(c: int, rows_per_object: int) -> int:
-    """Objects per block: ~2**21 values of the widest per-edge tensor stay in cache; divides C."""
-    return math.gcd(c, max(1, 2**21 // rows_per_object))
+BLOCK_VALUES = 2**21  # values of the widest per-edge tensor in one block (~8 MB fp32)
+
+
+def _block_size(c: int, values_per_object: int) -> int:
+    """Objects per block: a power of two near ``BLOCK_VALUES / values_per_object`` dividing C."""
+    target = max(1, BLOCK_VALUES // values_per_object)
+    return math.gcd(c, 1 << (target.bit_length() - 1))
 
 
 def _pooled_mlp(mlp: MLP, first_rows, inputs, valid: jax.Array, layout: ObjectLayout, train: bool):

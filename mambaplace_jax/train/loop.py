@@ -30,7 +30,7 @@ from mambaplace_jax.errors import Preempted, ProcessLost, TrainingError, UserErr
 from mambaplace_jax.eval import embed
 from mambaplace_jax.eval import metrics as embed_metrics
 from mambaplace_jax.files import write_atomic
-from mambaplace_jax.models import STAGES, split_model
+from mambaplace_jax.models import STAGES, merge, split_model
 from mambaplace_jax.models.object_encoder import slots_transform
 from mambaplace_jax.parallel import (any_process, data_mesh, fetch, is_primary, local,
                                      process_rows, replicate, shard_batch)
@@ -81,15 +81,19 @@ def make_stage(stage: str, config) -> steps.Stage:
     return steps.Stage("fine", steps.make_fine_loss(config.train.fine.offset_weight))
 
 
-def make_tx(stage: str, tc, params, batches_per_epoch: int) -> optax.GradientTransformation:
+def make_tx(stage: str, tc, params, batches_per_epoch: int, *,
+            freeze_pointnet: bool = False) -> optax.GradientTransformation:
     """Adam (AdamW with a decay) whose learning rate follows the stage's schedule on the step
     count, inside the optimizer: the host never writes the rate into the state.
 
     ``opt_state.count`` is the global step (``reset_moments`` keeps it, ``_resume`` sets it), and
     ``opt_state.hyperparams["learning_rate"]`` is the rate of the latest update (what is logged).
+    ``freeze_pointnet``: the object encoder's PointNet++ parameters never change
+    (``steps.make_optimizer``).
     """
     return optax.inject_hyperparams(
-        lambda learning_rate: steps.make_optimizer(learning_rate, tc.weight_decay, params)
+        lambda learning_rate: steps.make_optimizer(learning_rate, tc.weight_decay, params,
+                                                   freeze_pointnet=freeze_pointnet)
     )(learning_rate=learning_rate_schedule(stage, tc, batches_per_epoch))
 
 
@@ -270,19 +274,30 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
                         f"training step; set {config_keys.flag(config_keys.stage_key(stage, 'epochs'))} "
                         "to 1 or more")
     model = wd.build_stage_model(config, stage, tokenizer.vocab_size)
+    freeze = _pointnet_frozen(config, stage, model, log)
     if stage != "pointnet" and config.train.pointnet_checkpoint:
         load_pointnet_into(model, config.train.pointnet_checkpoint, config, log=log)
+    elif freeze:
+        log(f"{config_keys.POINTNET_FREEZE} without {config_keys.POINTNET_CHECKPOINT}: PointNet++ "
+            "stays frozen at its random initialisation")
     elif stage != "pointnet" and getattr(model.object_encoder, "pointnet", None) is not None:
         log("PointNet++ starts from scratch (no train.pointnet_checkpoint given)")
     graphdef, params, rest = split_model(model)
     del model
-    tx = make_tx(stage, tc, params, it.batches_per_epoch)
+    tx = make_tx(stage, tc, params, it.batches_per_epoch, freeze_pointnet=freeze)
     state = steps.TrainState.create(params, rest, tx)
     ck = wd.checkpointer(workdir, stage, keep=config.train.keep_checkpoints)
     if resume and ck.steps():
         state = _resume(ck, state, it, stage, log)
     elif resume:
         log(f"--resume: no checkpoint in {ckdir} yet, starting from scratch")
+    # The coarse training batches carry the frozen features, computed from the PointNet++ this
+    # run trains with: the one loaded above or, on resume, the checkpoint's.
+    pointnet_features = None
+    if freeze and stage == "coarse":
+        pointnet = merge(graphdef, state.params, state.rest).object_encoder.pointnet
+        pointnet_features = wd.pointnet_features(config, pointnet, train_data, data_dir, log=log)
+        del pointnet
     # Only now that the run's state fits: a failed resume leaves the old config.json as it was.
     if is_primary():
         write_atomic(workdir / wd.CONFIG_FILE, lambda f: f.write(
@@ -298,7 +313,8 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
     processes = jax.process_count()
     source = batching.Prefetch(it, depth=config.data.prefetch) if config.data.prefetch else it
     # PointNet++ skips padded objects; slots index a whole batch, so not with several processes.
-    add_slots = (slots_transform(config.model, stage, bucket=math.lcm(64, mesh.devices.size))
+    add_slots = (slots_transform(config.model, stage, bucket=math.lcm(64, mesh.devices.size),
+                                 pointnet_cached=pointnet_features is not None)
                  if processes == 1 else None)
     log(f"training {config.model.family} {stage} on {data_dir} -> {workdir} "
         f"({total} steps, batch {tc.batch_size}, {mesh.devices.size} device(s))")
@@ -337,6 +353,8 @@ def _train(config, workdir: Path, stage: str, *, resume: bool, log) -> dict[str,
                 batch = next(source)
                 if features is not None:
                     batch = features(batch)
+                if pointnet_features is not None:
+                    batch = pointnet_features(batch)
                 if add_slots is not None:
                     batch = add_slots(batch)
                 # The hot path never waits on the device nor copies to it implicitly: the batch
@@ -448,6 +466,18 @@ class StopSignals:
     def __exit__(self, *exc) -> None:
         for s, handler in self._old.items():
             signal.signal(s, handler)
+
+
+def _pointnet_frozen(config, stage: str, model: nnx.Module, log) -> bool:
+    """Whether this run freezes a PointNet++ (``train.pointnet_freeze``; never the pointnet
+    stage itself, which trains it); a flag that finds no PointNet++ to freeze is logged."""
+    if stage == "pointnet" or not config.train.pointnet_freeze:
+        return False
+    if getattr(model.object_encoder, "pointnet", None) is None:
+        log(f"{config_keys.POINTNET_FREEZE}: this model runs no PointNet++ "
+            f"({config_keys.CLASS_EMBED}=true); nothing to freeze")
+        return False
+    return True
 
 
 def _check_family(workdir: Path, config) -> None:

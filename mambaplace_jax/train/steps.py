@@ -141,8 +141,31 @@ def no_decay_mask(params) -> Any:
     return jax.tree_util.tree_map_with_path(decays, params)
 
 
-def make_optimizer(learning_rate, weight_decay: float, params) -> optax.GradientTransformation:
-    """Adam (the reference), or AdamW with the decay mask when ``weight_decay`` > 0."""
+FROZEN_POINTNET = ("object_encoder", "pointnet")  # the path of a frozen PointNet++'s params
+
+
+def pointnet_mask(params) -> Any:
+    """True on the parameters of the object encoder's PointNet++ (``object_encoder/pointnet``)."""
+    def under(path, _):
+        names = [str(getattr(k, "key", getattr(k, "name", k))) for k in path]
+        return tuple(names[:len(FROZEN_POINTNET)]) == FROZEN_POINTNET
+
+    return jax.tree_util.tree_map_with_path(under, params)
+
+
+def make_optimizer(learning_rate, weight_decay: float, params, *,
+                   freeze_pointnet: bool = False) -> optax.GradientTransformation:
+    """Adam (the reference), or AdamW with the decay mask when ``weight_decay`` > 0.
+
+    ``freeze_pointnet`` (``train.pointnet_freeze``): the PointNet++ parameters get a zero update
+    and no optimizer state. Their gradient is zero already (the frozen PointNet++ is under
+    ``stop_gradient`` or does not run), but AdamW's decay would still move them.
+    """
     if weight_decay > 0:
-        return optax.adamw(learning_rate, weight_decay=weight_decay, mask=no_decay_mask(params))
-    return optax.adam(learning_rate)
+        tx = optax.adamw(learning_rate, weight_decay=weight_decay, mask=no_decay_mask(params))
+    else:
+        tx = optax.adam(learning_rate)
+    if not freeze_pointnet:
+        return tx
+    labels = jax.tree.map(lambda frozen: "frozen" if frozen else "trained", pointnet_mask(params))
+    return optax.multi_transform({"trained": tx, "frozen": optax.set_to_zero()}, labels)
