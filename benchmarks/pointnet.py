@@ -59,7 +59,7 @@ def batch(cells: int, seed: int = 0):
     return xyz, rgb, mask
 
 
-def measure(cells: int, reps: int, cases) -> list[dict]:
+def measure(cells: int, reps: int, cases, layouts=("compact", "padded")) -> list[dict]:
     import jax
     import jax.numpy as jnp
     from flax import nnx
@@ -73,7 +73,8 @@ def measure(cells: int, reps: int, cases) -> list[dict]:
 
     def features(params, rest, xyz, rgb, mask, slots, train):
         m = nnx.merge(graphdef, params, rest, copy=True)
-        return m(xyz, rgb, object_mask=mask, slots=slots, train=train)["features2"].sum()
+        kw = {} if slots is None else {"slots": slots}  # (a tree from before slots runs padded)
+        return m(xyz, rgb, object_mask=mask, train=train, **kw)["features2"].sum()
 
     fns = {
         "eval_fwd": lambda p, r, *a: features(p, r, *a, False),
@@ -82,24 +83,28 @@ def measure(cells: int, reps: int, cases) -> list[dict]:
             lambda p: features(p, r, *a, True))(p),
     }
     rows = []
-    for layout in ("compact", "padded"):
+    for layout in layouts:
         slots = jnp.asarray(object_slots(mask)) if layout == "compact" else None
         for case in cases:
-            t0 = time.perf_counter()
-            step = jax.jit(fns[case]).lower(params, rest, *args, slots).compile()
-            compile_s = time.perf_counter() - t0
-            jax.block_until_ready(step(params, rest, *args, slots))
-            times = []
-            for _ in range(reps):
+            row = {"case": case, "layout": layout, "cells": cells, "objects": int(mask.sum()),
+                   "rows": int(slots.shape[0]) if slots is not None else mask.size,
+                   "gflop": flops_per_object() * int(mask.sum()) / 1e9 * (3 if case.endswith("bwd") else 1)}
+            try:
                 t0 = time.perf_counter()
+                step = jax.jit(fns[case]).lower(params, rest, *args, slots).compile()
+                row["compile_s"] = time.perf_counter() - t0
                 jax.block_until_ready(step(params, rest, *args, slots))
-                times.append(time.perf_counter() - t0)
-            gflop = flops_per_object() * int(mask.sum()) / 1e9 * (3 if case.endswith("bwd") else 1)
-            sec = statistics.median(times)
-            rows.append({"case": case, "layout": layout, "cells": cells, "objects": int(mask.sum()),
-                         "rows": int(slots.shape[0]) if slots is not None else mask.size,
-                         "seconds": sec, "compile_s": compile_s, "gflop": gflop,
-                         "gflop_per_s": gflop / sec, "loadavg": loadavg()})
+                times = []
+                for _ in range(reps):
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(step(params, rest, *args, slots))
+                    times.append(time.perf_counter() - t0)
+                row.update(seconds=statistics.median(times), times=times)
+                row["gflop_per_s"] = row["gflop"] / row["seconds"]
+            except Exception as e:  # e.g. out of memory: the row says so
+                row.update(seconds=None, gflop_per_s=None, error=str(e).splitlines()[0][:200])
+            row["loadavg"] = loadavg()
+            rows.append(row)
             print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -109,20 +114,24 @@ def main(argv=None) -> int:
     p.add_argument("--cells", type=int, default=64)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--cases", default="eval_fwd,train_fwd,train_fwd_bwd")
+    p.add_argument("--layouts", default="compact,padded")
     p.add_argument("--json", default=None, help="write {info, rows} here")
     a = p.parse_args(argv)
     info = {"versions": versions(), "loadavg_before": loadavg(),
             "flops_per_object": flops_per_object()}
     peak = matmul_peak(4096)
     print(json.dumps({"matmul_peak": peak}), flush=True)
-    rows = measure(a.cells, a.reps, a.cases.split(","))
+    rows = measure(a.cells, a.reps, a.cases.split(","), a.layouts.split(","))
     for r in rows:
-        r["pct_of_matmul_peak"] = 100.0 * r["gflop_per_s"] / peak["peak_gflop_per_s"]
+        r["pct_of_matmul_peak"] = (100.0 * r["gflop_per_s"] / peak["peak_gflop_per_s"]
+                                   if r["gflop_per_s"] else None)
     info.update(matmul_peak=peak, loadavg_after=loadavg())
     print("| case | layout | rows | s | GFLOP/s | % peak |\n|---|---|---|---|---|---|")
+    fmt = lambda v, spec: "-" if v is None else format(v, spec)
     for r in rows:
-        print(f"| {r['case']} | {r['layout']} | {r['rows']} | {r['seconds']:.2f} | "
-              f"{r['gflop_per_s']:.1f} | {r['pct_of_matmul_peak']:.1f} |")
+        print(f"| {r['case']} | {r['layout']} | {r['rows']} | {fmt(r['seconds'], '.2f')} | "
+              f"{fmt(r['gflop_per_s'], '.1f')} | {fmt(r['pct_of_matmul_peak'], '.1f')} |"
+              + (f" {r['error']}" if r.get("error") else ""))
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"info": info, "rows": rows}, f, indent=1)

@@ -106,13 +106,21 @@ def matmul_peak(n: int, reps: int = 3) -> dict:
 # ----------------------------------------------------------------------------- worker
 
 
-def _setup(family, stage, size, batch_size):
+def _setup(family, stage, size, batch_size, freeze=False):
+    """Config, the random batch, and the same initial weights on both sides. The JAX batch gets
+    what the training loop adds on the host: ``object_slots`` (PointNet++ skips padding) or, with
+    ``freeze`` and a PointNet++ (coarse), ``object_pointnet`` — random stand-ins for the cached
+    frozen features (``train.pointnet_freeze``)."""
+    import dataclasses
+
     from flax import nnx
 
     from benchmarks import torch_models as tm
     from mambaplace_jax.config import base_config
     from mambaplace_jax.convert import load_torch_state
     from mambaplace_jax.models import ModelConfig, build_model, conversion_kwargs
+    from mambaplace_jax.models.object_encoder import slots_transform
+    import numpy as np
     import torch
 
     config = base_config(family, size)
@@ -123,6 +131,12 @@ def _setup(family, stage, size, batch_size):
                             token_len=config.data.token_len, t5_len=config.model.text.t5_max_len, seed=0)
     torch.manual_seed(0)
     tmod = tm.torch_model(cfg, stage)
+    if freeze and not cfg.class_embed and stage == "coarse":
+        cfg = dataclasses.replace(cfg, pointnet_frozen=True)
+        feats = np.random.default_rng(1).normal(size=batch["object_mask"].shape + (256,))
+        batch["object_pointnet"] = (np.maximum(feats, 0) * batch["object_mask"][..., None]).astype(np.float32)
+    elif add_slots := slots_transform(cfg, stage):
+        batch = add_slots(batch)
     model = build_model(cfg, stage, rngs=nnx.Rngs(0))
     load_torch_state(model, tm.state_dict_numpy(tmod), **conversion_kwargs(cfg, stage))
     return config, tc, cfg, batch, tmod, model
@@ -144,8 +158,11 @@ def run_jax(config, tc, batch, model, stage, a):
     from mambaplace_jax.models import split_model
     from mambaplace_jax.train import loop, steps
 
+    from mambaplace_jax.nn import pointnet
+
     graphdef, params, rest = split_model(model)
-    tx = loop.make_tx(stage, tc, params, 1000)
+    frozen = model.object_encoder.cfg.pointnet_frozen
+    tx = loop.make_tx(stage, tc, params, 1000, freeze_pointnet=frozen)
     state = steps.TrainState.create(params, rest, tx)
     jb = {k: jnp.asarray(v) for k, v in batch.items()}
     rng = jax.random.PRNGKey(0)
@@ -153,7 +170,13 @@ def run_jax(config, tc, batch, model, stage, a):
     t0 = time.perf_counter()
     compiled = fn.lower(state, jb, rng).compile()
     compile_s = time.perf_counter() - t0
-    cost = compiled.cost_analysis()
+    # XLA counts a loop body once: count FLOPs on a trace whose PointNet++ takes every object in
+    # one block (a single iteration; the FPS loop stays under-counted, a small part).
+    blocks, pointnet.BLOCK_VALUES = pointnet.BLOCK_VALUES, 1 << 62
+    try:
+        cost = fn.lower(state, jb, rng).cost_analysis()
+    finally:
+        pointnet.BLOCK_VALUES = blocks
     if isinstance(cost, (list, tuple)):
         cost = cost[0] if cost else {}
     flops = float((cost or {}).get("flops", float("nan")))
@@ -211,12 +234,17 @@ def worker(family, stage, size, group, a) -> None:
     import torch
 
     torch.set_num_threads(a.torch_threads or torch.get_num_threads())
-    config, tc, cfg, batch, tmod, model = _setup(family, stage, size, a.batch_size)
+    config, tc, cfg, batch, tmod, model = _setup(family, stage, size, a.batch_size,
+                                                 freeze=a.pointnet_freeze)
     bs = int(batch["valid"].shape[0])
+    pointnet = ("none" if cfg.class_embed else
+                "frozen, cached features" if "object_pointnet" in batch else "trained")
     base = {"family": family, "stage": stage, "size": size, "batch": bs,
-            "num_points": int(batch["xyz"].shape[2]), "pointnet": not cfg.class_embed,
+            "num_points": int(batch["xyz"].shape[2]), "pointnet": pointnet,
             "text": cfg.text.backbone, "word_dim": cfg.text.word_dim}
     impls = ["jax", "torch_eager"] if group == "main" else ["torch_compile"]
+    if "object_pointnet" in batch:
+        impls = ["jax"] if group == "main" else []  # the torch side has no frozen-cache path
     for impl in impls:
         t0 = time.perf_counter()
         if impl == "jax":
@@ -233,7 +261,7 @@ def worker(family, stage, size, group, a) -> None:
 def _run_row(family, stage, size, group, a, timeout):
     cmd = [sys.executable, "-m", "benchmarks.train_step", "--worker", family, stage, size, group,
            "--min-steps", str(a.min_steps), "--max-steps", str(a.max_steps), "--budget-s", str(a.budget_s),
-           "--torch-threads", str(a.torch_threads)]
+           "--torch-threads", str(a.torch_threads)] + (["--pointnet-freeze"] if a.pointnet_freeze else [])
     if a.batch_size:
         cmd += ["--batch-size", str(a.batch_size)]
     out, note = "", ""
@@ -286,6 +314,9 @@ def main(argv=None) -> int:
     p.add_argument("--row-timeout", type=float, default=None, help="seconds per subprocess")
     p.add_argument("--peak-n", type=int, default=None)
     p.add_argument("--torch-threads", type=int, default=0)
+    p.add_argument("--pointnet-freeze", action="store_true",
+                   help="coarse rows with a PointNet++ use a frozen one with cached features "
+                        "(train.pointnet_freeze), JAX only")
     p.add_argument("--batch-size", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--json", default=None, help="write the rows (a JSON list) here")
     p.add_argument("--worker", nargs=4, metavar=("FAMILY", "STAGE", "SIZE", "GROUP"), help=argparse.SUPPRESS)

@@ -21,12 +21,17 @@ def _max(x: jax.Array, axis: int) -> jax.Array:
 
 
 def _max_fwd(x, axis):
-    return jnp.max(x, axis=axis), x
+    out = jnp.max(x, axis=axis)
+    return out, (x, out)
 
 
-def _max_bwd(axis, x, g):
-    first = jnp.argmax(x, axis=axis, keepdims=True)  # first maximum, as torch
-    iota = jax.lax.broadcasted_iota(first.dtype, x.shape, axis)
+def _max_bwd(axis, res, g):
+    x, out = res
+    # The first position equal to the maximum, as torch: one plain min-reduction given the
+    # maximum (about 2x faster on CPU than argmax's value-and-index reduction).
+    iota = jax.lax.broadcasted_iota(jnp.int32, x.shape, axis)
+    hit = jnp.where(x == jnp.expand_dims(out, axis), iota, x.shape[axis])
+    first = jnp.min(hit, axis=axis, keepdims=True)
     return (jnp.where(iota == first, jnp.expand_dims(g, axis), jnp.zeros((), g.dtype)),)
 
 
