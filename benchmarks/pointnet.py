@@ -64,10 +64,10 @@ def measure(cells: int, reps: int, cases, layouts=("compact", "padded")) -> list
     import jax.numpy as jnp
     from flax import nnx
 
-    from mambaplace_jax.nn.pointnet import PointNet2, object_slots
+    from mambaplace_jax.nn import pointnet
 
     xyz, rgb, mask = batch(cells)
-    model = PointNet2(rngs=nnx.Rngs(0))
+    model = pointnet.PointNet2(rngs=nnx.Rngs(0))
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     args = [jnp.asarray(a) for a in (xyz, rgb, mask)]
 
@@ -84,7 +84,7 @@ def measure(cells: int, reps: int, cases, layouts=("compact", "padded")) -> list
     }
     rows = []
     for layout in layouts:
-        slots = jnp.asarray(object_slots(mask)) if layout == "compact" else None
+        slots = jnp.asarray(pointnet.object_slots(mask)) if layout == "compact" else None
         for case in cases:
             row = {"case": case, "layout": layout, "cells": cells, "objects": int(mask.sum()),
                    "rows": int(slots.shape[0]) if slots is not None else mask.size,

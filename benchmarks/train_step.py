@@ -172,9 +172,10 @@ def run_jax(config, tc, batch, model, stage, a):
     compile_s = time.perf_counter() - t0
     # XLA counts a loop body once: count FLOPs on a trace whose PointNet++ takes every object in
     # one block (a single iteration; the FPS loop stays under-counted, a small part).
-    blocks, pointnet.BLOCK_VALUES = pointnet.BLOCK_VALUES, 1 << 62
-    try:
-        cost = fn.lower(state, jb, rng).cost_analysis()
+    blocks, pointnet.BLOCK_VALUES = pointnet.BLOCK_VALUES, None
+    try:  # a fresh jit: the setting is read while tracing, and fn's trace is cached
+        one_block = jax.jit(steps.make_train_step(graphdef, tx, loop.make_stage(stage, config)))
+        cost = one_block.lower(state, jb, rng).cost_analysis()
     finally:
         pointnet.BLOCK_VALUES = blocks
     if isinstance(cost, (list, tuple)):

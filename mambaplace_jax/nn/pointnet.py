@@ -306,7 +306,11 @@ BLOCK_VALUES = 2**21  # values of the widest per-edge tensor in one block (~8 MB
 
 
 def _block_size(c: int, values_per_object: int) -> int:
-    """Objects per block: a power of two near ``BLOCK_VALUES / values_per_object`` dividing C."""
+    """Objects per block: a power of two near ``BLOCK_VALUES / values_per_object`` dividing C
+    (``BLOCK_VALUES = None``: all in one block, e.g. for XLA's cost analysis, which counts a
+    loop body once)."""
+    if BLOCK_VALUES is None:
+        return c
     target = max(1, BLOCK_VALUES // values_per_object)
     return math.gcd(c, 1 << (target.bit_length() - 1))
 
