@@ -161,6 +161,7 @@ def test_object_encoder_reads_cached_features_as_the_frozen_pointnet_computes(
     cached = ObjectPointNetFeatures(feats)(batch)
     assert cached["object_pointnet"].shape == idx.shape + (256,)
     assert not cached["object_pointnet"][~real].any()
+    assert "xyz" not in cached and "rgb" not in cached  # the points stay on the host
     graphdef, params, rest = split_model(model.object_encoder)
 
     def encode(params, rest, batch, train):

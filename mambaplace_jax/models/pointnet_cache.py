@@ -220,8 +220,10 @@ class ObjectPointNetFeatures:
     """Batch transform adding ``object_pointnet`` (B, M, 256) float32: the cached ``features2``
     of each slot's global object (``object_index``), zeros for padding slots (-1).
 
-    The object encoder then skips PointNet++ (``ObjectEncoder``); meant for the coarse stage's
-    training batches, whose ``object_index`` are objects of the cached split.
+    The object encoder then skips PointNet++ (``ObjectEncoder``), so the points (``xyz``,
+    ``rgb``: 11 MB per batch of 64 x 28 x 256) are dropped rather than sent to the device;
+    meant for the coarse stage's training batches, whose ``object_index`` are objects of the
+    cached split.
     """
 
     def __init__(self, features: np.ndarray):
@@ -236,4 +238,5 @@ class ObjectPointNetFeatures:
                              "cached objects: the batch is not of the cached split")
         out = self.features[np.maximum(idx, 0)]
         out[idx < 0] = 0.0
-        return {**batch, "object_pointnet": out}
+        kept = {k: v for k, v in batch.items() if k not in ("xyz", "rgb")}
+        return {**kept, "object_pointnet": out}
