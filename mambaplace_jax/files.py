@@ -1,4 +1,4 @@
-"""File rules every writer and checker shares: whole-file hashes and atomic writes.
+"""File rules every writer and checker shares: whole-file and in-file hashes, atomic writes.
 
 Standard library only (the lowest layer, like ``errors``).
 """
@@ -19,6 +19,16 @@ def sha256_file(path: str | os.PathLike) -> str:
         for block in iter(lambda: f.read(1 << 22), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def arrays_sha256(*arrays) -> bytes:
+    """sha256 digest of arrays' dtypes, shapes and C-order bytes: the checksum a cache file keeps
+    beside its arrays (numpy-like objects: ``dtype.str``, ``shape``, ``tobytes()``)."""
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.digest()
 
 
 def write_atomic(path: str | os.PathLike, write: Callable[[IO], None], *, text: bool = False

@@ -51,7 +51,7 @@ from tqdm.auto import tqdm
 from mambaplace_jax.data import store
 from mambaplace_jax.data.batching import sample_points
 from mambaplace_jax.data.split_view import SplitData
-from mambaplace_jax.files import sha256_file, write_atomic
+from mambaplace_jax.files import arrays_sha256, sha256_file, write_atomic
 from mambaplace_jax.nn.pointnet import PointNet2
 
 from .object_encoder import POINTNET_DIM, frozen_pointnet_features
@@ -80,12 +80,8 @@ def manifest_sha256(dataset_dir: str | os.PathLike) -> str:
     return sha256_file(path)
 
 
-def _checksum(identity: np.ndarray, features: np.ndarray) -> np.ndarray:
-    h = hashlib.sha256()
-    for a in (identity, features):
-        h.update(str((a.dtype.str, a.shape)).encode())
-        h.update(np.ascontiguousarray(a).tobytes())
-    return np.frombuffer(h.digest(), np.uint8)
+def _checksum(*arrays: np.ndarray) -> np.ndarray:
+    return np.frombuffer(arrays_sha256(*arrays), np.uint8)
 
 
 class CorruptCacheError(ValueError):

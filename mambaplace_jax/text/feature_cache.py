@@ -38,7 +38,7 @@ import numpy as np
 from flax import nnx
 from tqdm.auto import tqdm
 
-from mambaplace_jax.files import sha256_file, write_atomic
+from mambaplace_jax.files import arrays_sha256, sha256_file, write_atomic
 from mambaplace_jax.text.t5 import T5Config, load_t5_encoder, weight_files
 from mambaplace_jax.text.t5_tokenizer import T5Tokenizer
 
@@ -72,12 +72,8 @@ def checkpoint_identity(t5_dir: str | os.PathLike, tokenizer_file: str) -> dict:
     }
 
 
-def _checksum(sentences: np.ndarray, features: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    h = hashlib.sha256()
-    for a in (sentences, features, mask):
-        h.update(str((a.dtype.str, a.shape)).encode())
-        h.update(np.ascontiguousarray(a).tobytes())
-    return np.frombuffer(h.digest(), np.uint8)
+def _checksum(*arrays: np.ndarray) -> np.ndarray:
+    return np.frombuffer(arrays_sha256(*arrays), np.uint8)
 
 
 class CorruptShardError(ValueError):
