@@ -31,6 +31,9 @@ Two interchangeable evaluation modes, both chunked:
   from zero, an associative scan right to left for the incoming ones); then the chunks are
   independent and each runs the sequential mode's chunk backward (``_assoc_group`` at a time).
 
+Mamba-1's state is kept channels last, (..., N, D): its sums over the N states are then adds of
+whole D-vectors rather than 16-wide horizontal sums, which made both passes ~1.5x faster on CPU.
+
 The scan runs in float32 at least (float64 when an input is float64) whatever the input dtype; the
 output has ``x``'s dtype. Masked steps leave the state unchanged: ``delta`` is set to 0 there
 before ``exp`` (decay 1, input 0), so no ``inf * 0`` can appear in the forward or the gradients.
@@ -102,43 +105,49 @@ class _Variant(NamedTuple):
     single steps (Bt, ...) and on all chunks at once (Bt, nc, ...). Reductions are einsums: on
     CPU, multiply + sum forms of them made the backward step 1.6x slower."""
 
+    state_shape: Callable[[Array, Array], tuple[int, ...]]  # (x_t, B_t) -> shape of h_t
     log_decay: Callable[[Array, Array], Array]  # (dt_t, A) -> log a_t, broadcastable to h_t
     drive: Callable[[Array, Array, Array], Array]  # (x_t, dt_t, B_t) -> b_t
     readout: Callable[[Array, Array], Array]  # (h_t, C_t) -> <C_t, h_t>
-    # (x_t, dt_t, A, B_t, g_t, a_t, h_{t-1}) -> (dx_t, ddt_t, dA_t, dB_t): the gradients through
-    # a_t and b_t given g_t = dL/dh_t (dA_t summed over the leading axes).
+    pull: Callable[[Array, Array], Array]  # (dy_t, C_t) -> the readout's gradient on h_t
+    # (x_t, dt_t, A, B_t, g_t, q_t) -> (dx_t, ddt_t, dA_t, dB_t): the gradients through a_t and
+    # b_t given g_t = dL/dh_t and q_t = g_t a_t h_{t-1} (elementwise; dL/d(log a_t) once summed
+    # over what shares a decay). dA_t keeps the leading axes: summed once after the steps.
     grads: Callable[..., tuple[Array, Array, Array, Array]]
 
 
-def _s6_grads(x, dt, A, B, g, a, h_prev):
-    q = g * a * h_prev  # dL/d(log a_t)
-    w = jnp.einsum("...dn,...n->...d", g, B)  # dL/d(dt_t x_t)
-    ddt = jnp.einsum("...dn,dn->...d", q, A) + w * x
-    dA, dB = jnp.einsum("...dn,...d->dn", q, dt), jnp.einsum("...dn,...d->...n", g, dt * x)
-    return w * dt, ddt, dA, dB
+def _s6_grads(x, dt, A, B, g, q):
+    w = jnp.sum(g * B[..., None], -2)  # dL/d(dt_t x_t)
+    ddt = jnp.sum(q * A, -2) + w * x
+    return w * dt, ddt, q * dt[..., None, :], jnp.sum(g * (dt * x)[..., None, :], -1)
 
 
-def _ssd_grads(x, dt, A, B, g, a, h_prev):
-    q = a[..., 0, 0] * jnp.einsum("...hpn,...hpn->...h", g, h_prev)  # dL/d(log a_t), per head
+def _ssd_grads(x, dt, A, B, g, q):
+    q = jnp.sum(q, (-2, -1))  # per head: the decay is shared by its (P, N) state
     w = jnp.einsum("...hpn,...hn->...hp", g, B)
     ddt = q * A + jnp.einsum("...hp,...hp->...h", w, x)
-    dA = jnp.einsum("...h,...h->h", q, dt)
-    return w * dt[..., None], ddt, dA, jnp.einsum("...hpn,...hp->...hn", g, dt[..., None] * x)
+    return w * dt[..., None], ddt, q * dt, jnp.einsum("...hpn,...hp->...hn", g, dt[..., None] * x)
 
 
-# Mamba-1: x, delta (..., D); A (D, N); B, C (..., N); state (..., D, N).
+# Mamba-1: x, delta (..., D); A transposed, (N, D); B, C (..., N); state (..., N, D). Channels
+# last: the readout and the gradients' sums over N become adds of whole vectors instead of
+# 16-wide horizontal sums (on CPU the forward step ran 2x faster than with (..., D, N)).
 _S6 = _Variant(
-    lambda dt, A: dt[..., None] * A,
-    lambda x, dt, B: (dt * x)[..., None] * B[..., None, :],
-    lambda h, C: jnp.einsum("...dn,...n->...d", h, C),
+    lambda x, B: (*x.shape[:-1], B.shape[-1], x.shape[-1]),
+    lambda dt, A: dt[..., None, :] * A,
+    lambda x, dt, B: B[..., None] * (dt * x)[..., None, :],
+    lambda h, C: jnp.einsum("...nd,...n->...d", h, C),
+    lambda dy, C: C[..., None] * dy[..., None, :],
     _s6_grads,
 )
 # Mamba-2: x (..., H, P); dt (..., H); A (H,); B, C (..., H, N) (groups repeated); state
 # (..., H, P, N); one decay per head, (..., H, 1, 1).
 _SSD = _Variant(
+    lambda x, B: (*x.shape, B.shape[-1]),
     lambda dt, A: (dt * A)[..., None, None],
     lambda x, dt, B: (dt[..., None] * x)[..., None] * B[..., None, :],
     lambda h, C: jnp.einsum("...hpn,...hn->...hp", h, C),
+    lambda dy, C: dy[..., None] * C[..., None, :],
     _ssd_grads,
 )
 
@@ -157,32 +166,37 @@ def _carry_in(decay: Array, local: Array, *, reverse: bool) -> Array:
 
 def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
     """Backward of one chunk (K, Bt, ...) given its start state ``h0`` and the carry ``c`` (the
-    gradient entering its last state from later chunks): recompute its states, then run the
-    reverse recurrence with the input gradients of each step fused into its step.
+    gradient entering its last state from later chunks): recompute its states (and dC, which
+    needs only h_t and dy_t), then run the reverse recurrence with the other input gradients
+    fused into its step.
 
     Returns ``(carry for the previous chunk, (dx, ddt, dA, dB, dC))``.
     """
 
     def recompute(h, xs):
-        x, dt, B = xs
-        a = jnp.exp(var.log_decay(dt, A))
-        return a * h + var.drive(x, dt, B), (h, a)
+        x, dt, B, C, dy = xs
+        h_new = jnp.exp(var.log_decay(dt, A)) * h + var.drive(x, dt, B)
+        (dC,) = jax.vjp(lambda C: var.readout(h_new, C), C)[1](dy)
+        return h_new, (h, dC)
 
-    _, (h_prev, a) = jax.lax.scan(recompute, h0, (x, dt, B))
+    _, (h_prev, dC) = jax.lax.scan(recompute, h0, (x, dt, B, C, dy))
 
     def step(carry, xs):
         c, dA = carry
-        x, dt, B, C, dy, h_prev, a = xs
-        _, read_vjp = jax.vjp(var.readout, a * h_prev + var.drive(x, dt, B), C)
-        u, dC = read_vjp(dy)  # u_t = C_t dy_t, the readout's pull on h_t
-        g = c + u
+        x, dt, B, C, dy, h_prev = xs
+        # exp again rather than a stored a_t: on CPU reading a (K, Bt, D, N) tensor back cost
+        # more than the exp
+        a = jnp.exp(var.log_decay(dt, A))
+        g = c + var.pull(dy, C)
+        c = a * g
         # dL/d(log a_t) = g_t a_t h_{t-1}, formed from h_{t-1} (h_t - b_t would cancel)
-        dx, ddt, dA_t, dB = var.grads(x, dt, A, B, g, a, h_prev)
-        return (a * g, dA + dA_t), (dx, ddt, dB, dC)
+        dx, ddt, dA_t, dB = var.grads(x, dt, A, B, g, c * h_prev)
+        return (c, dA + dA_t), (dx, ddt, dB)
 
-    xs = (x, dt, B, C, dy, h_prev, a)
-    (c, dA), (dx, ddt, dB, dC) = jax.lax.scan(step, (c, jnp.zeros_like(A)), xs, reverse=True)
-    return c, (dx, ddt, dA, dB, dC)
+    xs = (x, dt, B, C, dy, h_prev)
+    dA = jnp.zeros(jax.eval_shape(lambda *a: var.grads(*a)[2], x[0], dt[0], A, B[0], h0, h0).shape)
+    (c, dA), (dx, ddt, dB) = jax.lax.scan(step, (c, dA.astype(A.dtype)), xs, reverse=True)
+    return c, (dx, ddt, jnp.sum(dA, tuple(range(dA.ndim - A.ndim))), dB, dC)
 
 
 def _seq_fwd(var, x, dt, A, B, C):
@@ -197,7 +211,7 @@ def _seq_fwd(var, x, dt, A, B, C):
         h, y = jax.lax.scan(step, h0, xs)
         return h, (y, h0)
 
-    h0 = jnp.zeros((*x.shape[2:], B.shape[-1]), x.dtype)
+    h0 = jnp.zeros(var.state_shape(x[0, 0], B[0, 0]), x.dtype)
     _, (y, h0s) = jax.lax.scan(chunk, h0, (x, dt, B, C))
     return y, h0s
 
@@ -226,7 +240,7 @@ def _assoc_fwd(var, x, dt, A, B, C):
         # a_t, b_t are formed inside the step, so no (K, Bt, nc, H, P, N) tensor appears
         return jnp.exp(var.log_decay(dt, A)) * h + var.drive(x, dt, B)
 
-    h0 = jnp.zeros((*x.shape[1:], B.shape[-1]), x.dtype)
+    h0 = jnp.zeros(var.state_shape(x[0], B[0]), x.dtype)
     if nc > 1:
         local, _ = jax.lax.scan(lambda h, xs: (advance(h, *xs), None), h0, (x, dt, B))
         h0 = _carry_in(jnp.exp(var.log_decay(jnp.sum(dt, 0), A)), local, reverse=False)
@@ -249,17 +263,18 @@ def _assoc_bwd(var, x, dt, A, B, C, h0s, dy):
 
         def step(c, xs):
             dt, C, dy = xs
-            u = dy[..., None] * C[..., None, :]  # the readout's pull on h_t (both variants)
-            return jnp.exp(var.log_decay(dt, A)) * (c + u), None
+            return jnp.exp(var.log_decay(dt, A)) * (c + var.pull(dy, C)), None
 
         local, _ = jax.lax.scan(step, jnp.moveaxis(c_in, 0, 1), (dt_, C_, dy_), reverse=True)
         decay = jnp.exp(var.log_decay(jnp.sum(dt_, 0), A))
         c_in = jnp.moveaxis(_carry_in(decay, local, reverse=True), 1, 0)
     # With every chunk's start state and incoming carry known, the chunks are independent.
+    # (No batch_size of 1: lax.map would vmap a batch of one, 3-5x slower on CPU.)
+    group = min(nc, _assoc_group())
     _, (dx, ddt, dA, dB, dC) = jax.lax.map(
         lambda xs: _chunk_grads(var, *xs[:2], A, *xs[2:]),
         (x, dt, B, C, h0s, c_in, dy),
-        batch_size=min(nc, _assoc_group()),
+        batch_size=group if group > 1 else None,
     )
     return dx, ddt, jnp.sum(dA, 0), dB, dC
 
@@ -370,7 +385,7 @@ def selective_scan(
     x_, delta, A, B, C, D = (v.astype(cdt) for v in (x, delta, A, B, C, D))
     if mask is not None:
         delta = jnp.where(mask[..., None], delta, 0.0)  # before exp: decay 1, input 0
-    y = _linear_scan(_S6, x_, delta, A, B, C, mode=mode, reverse=reverse, checkpoint=checkpoint)
+    y = _linear_scan(_S6, x_, delta, A.T, B, C, mode=mode, reverse=reverse, checkpoint=checkpoint)
     return (y + D * x_).astype(x.dtype)
 
 
@@ -391,9 +406,9 @@ def selective_scan_step(
     """
     cdt = _compute_dtype(h, x, delta, A, B, C, D)
     x_, delta, A, B, C, D, h = (v.astype(cdt) for v in (x, delta, A, B, C, D, h))
-    h = jnp.exp(_S6.log_decay(delta, A)) * h + _S6.drive(x_, delta, B)
+    h = jnp.exp(_S6.log_decay(delta, A.T)) * jnp.swapaxes(h, -1, -2) + _S6.drive(x_, delta, B)
     y = _S6.readout(h, C) + D * x_
-    return y.astype(x.dtype), h
+    return y.astype(x.dtype), jnp.swapaxes(h, -1, -2)  # the scan's (N, D) layout, as (D, N)
 
 
 # ----------------------------------------------------------------------------- Mamba-2 (SSD)
