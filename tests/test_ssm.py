@@ -169,14 +169,15 @@ def _ssd_jnp(x, dt, A, B, C, D, *, reverse=False, mask=None):
     + [("s6", False, True, np.float64), ("ssd", True, False, np.float64)],
 )
 def test_custom_vjp_matches_autodiff_across_chunks(variant, reverse, masked, dtype, monkeypatch):
-    """The hand-written backward against jax.grad of the plain recurrence over L = 10 steps: 4
-    chunks of 3 (2 padded steps) in sequential mode; 3 chunks of 4 in associative mode, their
-    backward 2 chunks at a time (so a remainder group of 1) and one at a time; chunks of 1."""
+    """The hand-written backward against jax.grad of the plain recurrence over L = 10 steps and 3
+    batch rows: 4 chunks of 3 (2 padded steps) in sequential mode, in batch blocks of 2 (one
+    padded row); 3 chunks of 4 in associative mode, their backward 2 chunks at a time (so a
+    remainder group of 1) and one at a time, one row per block; chunks of 1, rows together."""
     rng = np.random.default_rng(6)
     if variant == "s6":
-        args, scan, ref = _s6_inputs(rng, dtype, length=10), ssm.selective_scan, _s6_jnp
+        args, scan, ref = _s6_inputs(rng, dtype, 3, length=10), ssm.selective_scan, _s6_jnp
     else:
-        args, scan, ref = _ssd_inputs(rng, dtype, length=10), ssm.selective_scan_ssd, _ssd_jnp
+        args, scan, ref = _ssd_inputs(rng, dtype, 3, length=10), ssm.selective_scan_ssd, _ssd_jnp
     mask = None
     if masked:
         mask = rng.random(args[0].shape[:2]) > 0.4
@@ -185,14 +186,17 @@ def test_custom_vjp_matches_autodiff_across_chunks(variant, reverse, masked, dty
     weight = rng.normal(size=args[0].shape).astype(dtype)
     with _x64(dtype):
         want = _grads(lambda *a: ref(*a, reverse=reverse, mask=mask), args, weight)
-        for chunk, mode, group in [(3, "sequential", 1), (4, "associative", 2), (1, "associative", 1)]:
+        for chunk, mode, group, rows in [
+            (3, "sequential", 1, 2), (4, "associative", 2, 1), (1, "associative", 1, 99)
+        ]:
             monkeypatch.setattr(ssm, "_CHUNK", chunk)
             monkeypatch.setattr(ssm, "_assoc_group", lambda group=group: group)
+            monkeypatch.setattr(ssm, "_rows_per_block", lambda _, rows=rows: rows)
             got = _grads(lambda *a: scan(*a, mode=mode, reverse=reverse, mask=mask), args, weight)
             for name, g, w in zip("x delta A B C D".split(), got, want, strict=True):
                 assert g.dtype == dtype
                 np.testing.assert_allclose(
-                    g, w, rtol=TOL[dtype], atol=TOL[dtype], err_msg=f"chunk {chunk} {mode} d{name}"
+                    g, w, rtol=TOL[dtype], atol=TOL[dtype], err_msg=f"chunk {chunk} {mode} rows {rows} d{name}"
                 )
 
 

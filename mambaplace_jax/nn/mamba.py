@@ -75,6 +75,17 @@ def _causal_depthwise_conv(channels: int, d_conv: int, rngs: nnx.Rngs) -> nnx.Co
     )
 
 
+def _causal_conv(conv: nnx.Conv, x: Array) -> Array:
+    """The layer's causal depthwise conv over (B, L, C) as K shifted multiply-adds: what
+    ``conv(x)`` computes, without XLA:CPU's generic convolution, which took ~20 % of the small
+    coarse train step (forward and its two gradient convolutions) for this 4-tap filter."""
+    kernel, taps = conv.kernel[:, 0, :], conv.kernel.shape[0]
+    xp = jnp.pad(x, [(0, 0), (taps - 1, 0), (0, 0)])
+    length = x.shape[1]
+    out = sum(xp[:, k : k + length] * kernel[k] for k in range(taps))
+    return out + conv.bias[...]
+
+
 def _conv_step(conv: nnx.Conv, conv_state: Array, x_t: Array) -> tuple[Array, Array]:
     """Causal depthwise conv for one new step.
 
@@ -183,7 +194,7 @@ class Mamba(nnx.Module):
         del train, rng
         x = _masked(x, mask)
         xi, z = jnp.split(self.in_proj(x), 2, axis=-1)
-        xi = _masked(jax.nn.silu(self.conv1d(xi)), mask)
+        xi = _masked(jax.nn.silu(_causal_conv(self.conv1d, xi)), mask)
         delta, A, B, C = self._ssm_inputs(xi)
         y = selective_scan(xi, delta, A, B, C, self.D[...], mode=self.scan_mode, mask=mask)
         return _masked(self.out_proj(y * jax.nn.silu(z)), mask)
@@ -329,7 +340,7 @@ class Mamba2(nnx.Module):
         del train, rng
         x = _masked(x, mask)
         z, xbc, dt = jnp.split(self.in_proj(x), [self.d_inner, self.d_inner + self.conv_dim], axis=-1)
-        xbc = _masked(jax.nn.silu(self.conv1d(xbc)), mask)
+        xbc = _masked(jax.nn.silu(_causal_conv(self.conv1d, xbc)), mask)
         xs, B, C = self._split_xbc(xbc)
         A = -jnp.exp(self.A_log[...])
         y = selective_scan_ssd(xs, self._dt(dt), A, B, C, self.D[...], mode=self.scan_mode, mask=mask)

@@ -43,6 +43,7 @@ before ``exp`` (decay 1, input 0), so no ``inf * 0`` can appear in the forward o
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -57,6 +58,7 @@ SCAN_MODES = ("associative", "sequential")
 # backward holds two (K, B, D, N) tensors per chunk in work. On CPU (B=8, D=256, N=16, L=256 and
 # 1024) K = 8..64 were within noise in fwd+bwd, K >= 128 1.4-1.7x slower (out of cache).
 _CHUNK = 32  # read when tracing: tests shrink it to get several chunks from tiny inputs
+_BLOCK_BYTES = 1 << 17  # state bytes per batch block on CPU (``_rows_per_block``); read when tracing
 
 
 def _assoc_group() -> int:
@@ -154,10 +156,10 @@ _SSD = _Variant(
 
 def _carry_in(decay: Array, local: Array, *, reverse: bool) -> Array:
     """What enters each chunk from its neighbours, given each chunk's map ``h -> decay*h + local``
-    (axis 1 indexes the chunks): an associative scan of the maps, shifted by one chunk."""
-    _, out = jax.lax.associative_scan(_combine, (decay, local), axis=1, reverse=reverse)
-    zero = jnp.zeros_like(out[:, :1])
-    return jnp.concatenate([out[:, 1:], zero] if reverse else [zero, out[:, :-1]], axis=1)
+    (axis 0 indexes the chunks): an associative scan of the maps, shifted by one chunk."""
+    _, out = jax.lax.associative_scan(_combine, (decay, local), axis=0, reverse=reverse)
+    zero = jnp.zeros_like(out[:1])
+    return jnp.concatenate([out[1:], zero] if reverse else [zero, out[:-1]], axis=0)
 
 
 # ----------------------------------------------------------------------------- the core
@@ -227,30 +229,37 @@ def _seq_bwd(var, x, dt, A, B, C, h0s, dy):
     return dx, ddt, dA, dB, dC
 
 
-def _across(v):
-    # (nc, K, Bt, ...) -> (K, Bt, nc, ...): one scan step covers that step of every chunk
-    return jnp.moveaxis(v, 0, 2)
+def _steps(fn, init, xs, reverse=False):
+    """``lax.scan`` over the steps of every chunk at once, reading step k of each (nc, K, Bt, ...)
+    input in place (a strided slice, (nc, Bt, ...)) rather than from a transposed copy.
+    ``fn(carry, k, xs_k)``."""
+
+    def step(carry, k):
+        return fn(carry, k, [jax.lax.dynamic_index_in_dim(v, k, 1, keepdims=False) for v in xs])
+
+    return jax.lax.scan(step, init, jnp.arange(xs[0].shape[1]), reverse=reverse)
 
 
 def _assoc_fwd(var, x, dt, A, B, C):
-    x, dt, B, C = (_across(v) for v in (x, dt, B, C))
-    nc = x.shape[2]
+    nc = x.shape[0]
 
     def advance(h, x, dt, B):
-        # a_t, b_t are formed inside the step, so no (K, Bt, nc, H, P, N) tensor appears
+        # a_t, b_t are formed inside the step, so no (nc, K, Bt, ...) state tensor appears
         return jnp.exp(var.log_decay(dt, A)) * h + var.drive(x, dt, B)
 
-    h0 = jnp.zeros(var.state_shape(x[0], B[0]), x.dtype)
+    h0 = jnp.zeros(var.state_shape(x[:, 0], B[:, 0]), x.dtype)
     if nc > 1:
-        local, _ = jax.lax.scan(lambda h, xs: (advance(h, *xs), None), h0, (x, dt, B))
-        h0 = _carry_in(jnp.exp(var.log_decay(jnp.sum(dt, 0), A)), local, reverse=False)
+        local, _ = _steps(lambda h, k, xs: (advance(h, *xs), None), h0, (x, dt, B))
+        h0 = _carry_in(jnp.exp(var.log_decay(jnp.sum(dt, 1), A)), local, reverse=False)
 
-    def step(h, xs):
+    def step(carry, k, xs):
+        h, y = carry
         h = advance(h, *xs[:3])
-        return h, var.readout(h, xs[3])
+        # written in place into the (nc, K, Bt, ...) output, not stacked step-major and moved
+        return (h, jax.lax.dynamic_update_index_in_dim(y, var.readout(h, xs[3]), k, 1)), None
 
-    _, y = jax.lax.scan(step, h0, (x, dt, B, C))
-    return jnp.moveaxis(y, 2, 0), jnp.moveaxis(h0, 1, 0)
+    (_, y), _ = _steps(step, (h0, jnp.zeros_like(x)), (x, dt, B, C))
+    return y, h0
 
 
 def _assoc_bwd(var, x, dt, A, B, C, h0s, dy):
@@ -259,15 +268,12 @@ def _assoc_bwd(var, x, dt, A, B, C, h0s, dy):
     if nc > 1:
         # Each chunk's outgoing gradient carry a_1 g_1 with nothing coming in, then (associative
         # scan, right to left) what comes in from the later chunks.
-        dt_, C_, dy_ = (_across(v) for v in (dt, C, dy))
-
-        def step(c, xs):
+        def step(c, k, xs):
             dt, C, dy = xs
             return jnp.exp(var.log_decay(dt, A)) * (c + var.pull(dy, C)), None
 
-        local, _ = jax.lax.scan(step, jnp.moveaxis(c_in, 0, 1), (dt_, C_, dy_), reverse=True)
-        decay = jnp.exp(var.log_decay(jnp.sum(dt_, 0), A))
-        c_in = jnp.moveaxis(_carry_in(decay, local, reverse=True), 1, 0)
+        local, _ = _steps(step, c_in, (dt, C, dy), reverse=True)
+        c_in = _carry_in(jnp.exp(var.log_decay(jnp.sum(dt, 1), A)), local, reverse=True)
     # With every chunk's start state and incoming carry known, the chunks are independent.
     # (No batch_size of 1: lax.map would vmap a batch of one, 3-5x slower on CPU.)
     group = min(nc, _assoc_group())
@@ -327,6 +333,31 @@ def _linear_scan(
     """
     if mode not in SCAN_MODES:
         raise ValueError(f"unknown scan mode {mode!r}; expected one of {SCAN_MODES}")
+    batch = x.shape[0]
+    state_bytes = math.prod(var.state_shape(x[0, 0], B[0, 0])) * x.dtype.itemsize
+    rows = _rows_per_block(state_bytes)
+    if rows >= batch:
+        return _scan_rows(var, x, dt, A, B, C, mode, reverse, checkpoint)
+    # Batch blocks, one after the other. Padded rows are all zero: dt = 0 leaves them at h = 0.
+    nb = -(-batch // rows)
+    blocks = tuple(
+        jnp.pad(v, [(0, nb * rows - batch)] + [(0, 0)] * (v.ndim - 1)).reshape(nb, rows, *v.shape[1:])
+        for v in (x, dt, B, C)
+    )
+    y = jax.lax.map(lambda v: _scan_rows(var, v[0], v[1], A, v[2], v[3], mode, reverse, checkpoint), blocks)
+    return y.reshape(nb * rows, *y.shape[2:])[:batch]
+
+
+def _rows_per_block(state_bytes: int) -> int:
+    """Batch rows scanned together. On CPU the step's tensors must stay in cache: at 64 rows of
+    (16, 256) states, blocks of 8 rows (128 KiB of state) made the fwd+bwd 1.65x faster than
+    all rows at once (4 rows: 1.4x, 16: 1.3x). Elsewhere every row at once, for parallelism."""
+    if jax.default_backend() != "cpu":
+        return 1 << 30
+    return max(1, _BLOCK_BYTES // state_bytes)
+
+
+def _scan_rows(var, x, dt, A, B, C, mode, reverse, checkpoint):
     batch, length = x.shape[:2]
     inputs = (x, dt, B, C)
     if reverse:
