@@ -70,6 +70,7 @@ if [ "$DRY" = 1 ]; then
 else
   part scan_vs_attention timeout 150 "$PY" -m benchmarks.scan_vs_attention --quick --json "$DIR/scan_vs_attention.json"
   part train_step timeout 240 "$PY" -m benchmarks.train_step --quick --size paper --impls jax torch_eager \
+    --family mambaplace mambaplace_release text2loc \
     --row-timeout 60 --json "$DIR/train_step.json"
   part train_run timeout 150 "$PY" train.py --stage coarse --config.train.max_steps=50 --workdir "$DIR/train_run"
 fi

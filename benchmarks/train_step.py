@@ -47,6 +47,7 @@ STAGES = ("coarse", "fine")
 SIZES = ("small", "paper")
 IMPLS = ("jax", "torch_eager", "torch_compile")
 VOCAB = 1000  # word-embedding rows (the synthetic city's vocabulary is a few hundred words)
+QUICK_PAPER = ("mambaplace", "coarse")  # the paper-size row of --quick: the published model
 ROW_KEYS = ("family", "stage", "size", "impl", "step_ms", "samples_per_s", "compile_s",
             "gflops_per_step", "gflop_per_s", "pct_of_matmul_peak")
 
@@ -298,14 +299,17 @@ def finish(rec: dict, peak: float, flops_by_key: dict) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
-                   help="2-3 timed steps per row, paper batch 2 on CPU, 2048^2 peak matmul, no "
-                        "torch_compile at paper size (under 5 minutes on 2 CPU cores)")
+                   help="jax and torch_eager only, every family and stage at size small and "
+                        f"{'/'.join(QUICK_PAPER)} at size paper (batch 2 on CPU), 2-3 timed steps "
+                        "per row, 2048^2 peak matmul: under 5 minutes on 2 CPU cores. --family, "
+                        "--stage, --size and --impls given explicitly widen it")
     p.add_argument("--dry-run", action="store_true",
                    help="the smallest run: size tiny, text2loc coarse, 1 timed step, no torch_compile")
-    p.add_argument("--family", nargs="+", choices=FAMILIES, default=list(FAMILIES))
-    p.add_argument("--stage", nargs="+", choices=STAGES, default=list(STAGES))
-    p.add_argument("--size", nargs="+", choices=SIZES + ("tiny",), default=list(SIZES))
-    p.add_argument("--impls", nargs="+", choices=IMPLS, default=list(IMPLS))
+    p.add_argument("--family", nargs="+", choices=FAMILIES, default=None, help="default: all")
+    p.add_argument("--stage", nargs="+", choices=STAGES, default=None, help="default: both")
+    p.add_argument("--size", nargs="+", choices=SIZES + ("tiny",), default=None, help="default: both")
+    p.add_argument("--impls", nargs="+", choices=IMPLS, default=None,
+                   help="default: all three (--quick: jax torch_eager)")
     p.add_argument("--paper-batch", type=int, default=None,
                    help="batch at size paper (default: the config's 64 / 32 on an accelerator, "
                         "8 on CPU, 2 with --quick on CPU)")
@@ -323,6 +327,11 @@ def main(argv=None) -> int:
     p.add_argument("--worker", nargs=4, metavar=("FAMILY", "STAGE", "SIZE", "GROUP"), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     quick, dry = a.quick or a.dry_run, a.dry_run
+    # --quick narrows only what was not given: paper rows of QUICK_PAPER only, no torch_compile
+    paper_rows = None if (a.family or a.stage or not a.quick) else {tuple(QUICK_PAPER)}
+    a.family, a.stage = a.family or list(FAMILIES), a.stage or list(STAGES)
+    a.size = a.size or list(SIZES)
+    a.impls = a.impls or (["jax", "torch_eager"] if quick else list(IMPLS))
     a.min_steps = a.min_steps or (1 if dry else 2 if quick else 3)
     a.max_steps = a.max_steps or (1 if dry else 3 if quick else 10)
     a.budget_s = a.budget_s if a.budget_s is not None else (0.0 if quick else 20.0)
@@ -348,11 +357,13 @@ def main(argv=None) -> int:
     for size in a.size:
         for family in a.family:
             for stage in a.stage:
+                if size == "paper" and paper_rows and (family, stage) not in paper_rows:
+                    continue
                 a.batch_size = a.paper_batch if size == "paper" else None
                 groups = []
                 if {"jax", "torch_eager"} & set(a.impls):
                     groups.append("main")
-                if "torch_compile" in a.impls and not (quick and size == "paper"):
+                if "torch_compile" in a.impls:
                     groups.append("compile")
                 recs, notes = [], {}
                 for group in groups:
@@ -368,8 +379,7 @@ def main(argv=None) -> int:
                     if impl in got:
                         rec = next(r for r in recs if r["impl"] == impl)
                     else:
-                        why = notes.get(group) or ("not run with --quick at size paper"
-                                                   if group == "compile" else "not run")
+                        why = notes.get(group) or "not run"
                         rec = {"family": family, "stage": stage, "size": size, "impl": impl,
                                "batch": a.batch_size, "note": why}
                     rows.append(finish(rec, peak["peak_gflop_per_s"], flops))
