@@ -153,6 +153,35 @@ def test_train_requires_rng_when_dropout():
         jax.eval_shape(lambda s: nnx.merge(graphdef, s)(make_batch(), train=True), state)
 
 
+@pytest.mark.parametrize("rate", [0.1, 0.5])
+def test_dropout_mask_is_bernoulli_and_keyed(rate):
+    """nn.attention.Dropout's hashed mask: the drop rate, independence of neighbouring elements
+    and of two keys (within 6 standard deviations at 2**18 elements), the scaling, the gradient,
+    one mask per key; the identity in eval mode and at rate 0."""
+    from mambaplace_jax.nn.attention import Dropout
+
+    x = jnp.asarray(np.random.default_rng(0).uniform(1.0, 2.0, (256, 1024)), jnp.float32)
+    drop = Dropout(rate)
+    y = np.asarray(drop(x, deterministic=False, rngs=jax.random.key(1)))
+    kept = y != 0
+    n = kept.size
+    tol = lambda p: 6 * np.sqrt(p * (1 - p) / n)  # noqa: E731
+    assert abs((~kept).mean() - rate) < tol(rate)
+    np.testing.assert_allclose(y[kept], np.asarray(x)[kept] / (1 - rate), rtol=1e-6)
+    both = (~kept[:, 1:] & ~kept[:, :-1]).mean()  # neighbours dropped together: rate**2
+    assert abs(both - rate**2) < tol(rate**2)
+    other = np.asarray(drop(x, deterministic=False, rngs=jax.random.key(2))) != 0
+    agree = (other == kept).mean()  # independent masks agree with probability p^2 + (1-p)^2
+    assert abs(agree - (rate**2 + (1 - rate) ** 2)) < tol(0.5)
+    np.testing.assert_array_equal(y, drop(x, deterministic=False, rngs=jax.random.key(1)))
+    g = jax.grad(lambda v: jnp.sum(drop(v, deterministic=False, rngs=jax.random.key(1))))(x)
+    np.testing.assert_allclose(np.asarray(g), kept / (1 - rate), rtol=1e-6)
+    assert drop(x, deterministic=True) is x
+    assert Dropout(0.0)(x, deterministic=False) is x
+    with pytest.raises(ValueError, match="key"):
+        drop(x, deterministic=False)
+
+
 @pytest.mark.parametrize("family", FAMILIES)
 def test_reference_quirks_forward(family):
     """Quirks: zero-padded 28 slots and unmasked pooling; padded tokens now matter."""

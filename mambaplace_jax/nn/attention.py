@@ -34,6 +34,44 @@ def _split_rng(rng: jax.Array | None, n: int, *, needed: bool, who: str):
     return list(jax.random.split(rng, n))
 
 
+def _fmix32(h: jax.Array) -> jax.Array:
+    # murmur3's 32-bit finalizer: a bijection of uint32 with full avalanche
+    h = (h ^ (h >> 16)) * jnp.uint32(0x85EBCA6B)
+    h = (h ^ (h >> 13)) * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+class Dropout(nnx.Module):
+    """`torch.nn.Dropout` / `nnx.Dropout`: in training, zero each element with probability
+    `rate` and scale the others by 1 / (1 - rate); otherwise the identity.
+
+    The mask is not drawn with threefry: two 32-bit words from the key seed a counter hash over
+    the element index (murmur3's finalizer, twice), a few integer ops per element. On XLA:CPU
+    threefry bits for the masks, recomputed again in the backward, were 27 % of the small
+    text2loc fine train step and 11 % of the default coarse one. The keep probability is exact to
+    2^-32; the bits are not cryptographic, only unbiased and uncorrelated across elements and keys
+    (tested in tests/test_models.py).
+    """
+
+    def __init__(self, rate: float):
+        self.rate = float(rate)
+
+    def __call__(self, x: jax.Array, *, deterministic: bool, rngs: jax.Array | None = None):
+        if deterministic or self.rate == 0.0:
+            return x
+        if rngs is None:
+            raise ValueError("Dropout: a key (`rngs`) is required in training")
+        if self.rate >= 1.0:
+            return jnp.zeros_like(x)
+        n = math.prod(x.shape)
+        if n >= 2**32:
+            raise ValueError(f"Dropout: {n} elements; the mask's counter is 32-bit")
+        s0, s1 = jax.random.bits(rngs, (2,), jnp.uint32)
+        h = _fmix32(_fmix32(jax.lax.iota(jnp.uint32, n).reshape(x.shape) ^ s0) + s1)
+        keep = h >= jnp.uint32(min(round(self.rate * 2**32), 2**32 - 1))
+        return jnp.where(keep, x / (1.0 - self.rate), jnp.zeros((), x.dtype))
+
+
 class MultiheadAttention(nnx.Module):
     """`torch.nn.MultiheadAttention` (kdim = vdim = embed_dim, bias=True), batch-first.
 
@@ -65,7 +103,7 @@ class MultiheadAttention(nnx.Module):
         )
         self.out_proj = torch_linear(embed_dim, embed_dim, rngs=rngs, param_dtype=param_dtype)
         self.out_proj.bias.set_value(jnp.zeros((embed_dim,), param_dtype))
-        self.dropout = nnx.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def torch_params(self):
         # torch stacks q;k;v on dim 0 of one (3D, D) tensor; out_proj is a plain Linear.
@@ -161,7 +199,7 @@ class TransformerEncoderLayer(nnx.Module):
         self.norm1 = _layer_norm(d_model, layer_norm_eps, rngs)
         self.norm2 = _layer_norm(d_model, layer_norm_eps, rngs)
         # torch's dropout, dropout1 and dropout2 share one rate; one stateless module serves all.
-        self.dropout = nnx.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def __call__(
         self,
@@ -212,7 +250,7 @@ class TransformerDecoderLayer(nnx.Module):
         self.norm1 = _layer_norm(d_model, layer_norm_eps, rngs)
         self.norm2 = _layer_norm(d_model, layer_norm_eps, rngs)
         self.norm3 = _layer_norm(d_model, layer_norm_eps, rngs)
-        self.dropout = nnx.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def __call__(
         self,
