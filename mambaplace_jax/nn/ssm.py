@@ -58,7 +58,7 @@ SCAN_MODES = ("associative", "sequential")
 # backward holds two (K, B, D, N) tensors per chunk in work. On CPU (B=8, D=256, N=16, L=256 and
 # 1024) K = 8..64 were within noise in fwd+bwd, K >= 128 1.4-1.7x slower (out of cache).
 _CHUNK = 32  # read when tracing: tests shrink it to get several chunks from tiny inputs
-_BLOCK_BYTES = 1 << 17  # state bytes per batch block on CPU (``_rows_per_block``); read when tracing
+_BLOCK_BYTES = 1 << 17  # state bytes per batch block on CPU (``_rows_per_block``)
 
 
 def _assoc_group() -> int:
@@ -102,8 +102,9 @@ def _combine(left: tuple[Array, Array], right: tuple[Array, Array]) -> tuple[Arr
 
 class _Variant(NamedTuple):
     """The per-step pieces of one scan variant, written with leading ``...`` so that they work on
-    single steps (Bt, ...) and on all chunks at once (Bt, nc, ...). Reductions are einsums: on
-    CPU, multiply + sum forms of them made the backward step 1.6x slower."""
+    single steps (Bt, ...) and on all chunks at once (nc, Bt, ...). Mamba-1's gradient sums are
+    multiply + sum forms: in its (N, D) layout einsums became transposed dots on CPU, 1.3-1.8x
+    slower (in the old (D, N) layout it was the other way round)."""
 
     state_shape: Callable[[Array, Array], tuple[int, ...]]  # (x_t, B_t) -> shape of h_t
     log_decay: Callable[[Array, Array], Array]  # (dt_t, A) -> log a_t, broadcastable to h_t
@@ -184,7 +185,7 @@ def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
     def step(carry, xs):
         c, dA = carry
         x, dt, B, C, dy, h_prev = xs
-        # exp again rather than a stored a_t: on CPU reading a (K, Bt, D, N) tensor back cost
+        # exp again rather than a stored a_t: on CPU reading a (K, Bt, *state) tensor back cost
         # more than the exp
         a = jnp.exp(var.log_decay(dt, A))
         g = c + var.pull(dy, C)
@@ -194,8 +195,9 @@ def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
         return (c, dA + dA_t), (dx, ddt, dB)
 
     xs = (x, dt, B, C, dy, h_prev)
-    dA = jnp.zeros(jax.eval_shape(lambda *a: var.grads(*a)[2], x[0], dt[0], A, B[0], h0, h0).shape)
-    (c, dA), (dx, ddt, dB) = jax.lax.scan(step, (c, dA.astype(A.dtype)), xs, reverse=True)
+    dA_t = jax.eval_shape(lambda *a: var.grads(*a)[2], x[0], dt[0], A, B[0], h0, h0)
+    init = (c, jnp.zeros(dA_t.shape, A.dtype))
+    (c, dA), (dx, ddt, dB) = jax.lax.scan(step, init, xs, reverse=True)
     return c, (dx, ddt, jnp.sum(dA, tuple(range(dA.ndim - A.ndim))), dB, dC)
 
 
@@ -338,11 +340,11 @@ def _linear_scan(
         return _scan_rows(var, x, dt, A, B, C, mode, reverse, checkpoint)
     # Batch blocks, one after the other. Padded rows are all zero: dt = 0 leaves them at h = 0.
     nb = -(-batch // rows)
-    blocks = tuple(
-        jnp.pad(v, [(0, nb * rows - batch)] + [(0, 0)] * (v.ndim - 1)).reshape(nb, rows, *v.shape[1:])
-        for v in (x, dt, B, C)
+    pad = lambda v: jnp.pad(v, [(0, nb * rows - batch)] + [(0, 0)] * (v.ndim - 1))  # noqa: E731
+    blocks = tuple(pad(v).reshape(nb, rows, *v.shape[1:]) for v in (x, dt, B, C))
+    y = jax.lax.map(
+        lambda v: _scan_rows(var, v[0], v[1], A, v[2], v[3], mode, reverse, checkpoint), blocks
     )
-    y = jax.lax.map(lambda v: _scan_rows(var, v[0], v[1], A, v[2], v[3], mode, reverse, checkpoint), blocks)
     return y.reshape(nb * rows, *y.shape[2:])[:batch]
 
 
