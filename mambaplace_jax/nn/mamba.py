@@ -62,6 +62,7 @@ def _dt_bias_init(dt_min: float, dt_max: float, floor: float) -> Callable:
 
 
 def _causal_depthwise_conv(channels: int, d_conv: int, rngs: nnx.Rngs) -> nnx.Conv:
+    # Holds conv1d's kernel and bias under torch's names; applied by _causal_conv / _conv_step.
     return nnx.Conv(
         channels,
         channels,

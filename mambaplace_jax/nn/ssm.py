@@ -106,7 +106,6 @@ class _Variant(NamedTuple):
     multiply + sum forms: in its (N, D) layout einsums became transposed dots on CPU, 1.3-1.8x
     slower (in the old (D, N) layout it was the other way round)."""
 
-    state_shape: Callable[[Array, Array], tuple[int, ...]]  # (x_t, B_t) -> shape of h_t
     log_decay: Callable[[Array, Array], Array]  # (dt_t, A) -> log a_t, broadcastable to h_t
     drive: Callable[[Array, Array, Array], Array]  # (x_t, dt_t, B_t) -> b_t
     readout: Callable[[Array, Array], Array]  # (h_t, C_t) -> <C_t, h_t>
@@ -134,7 +133,6 @@ def _ssd_grads(x, dt, A, B, g, q):
 # last: the readout and the gradients' sums over N become adds of whole vectors instead of
 # 16-wide horizontal sums (on CPU the forward step ran 2x faster than with (..., D, N)).
 _S6 = _Variant(
-    lambda x, B: (*x.shape[:-1], B.shape[-1], x.shape[-1]),
     lambda dt, A: dt[..., None, :] * A,
     lambda x, dt, B: B[..., None] * (dt * x)[..., None, :],
     lambda h, C: jnp.einsum("...nd,...n->...d", h, C),
@@ -144,13 +142,17 @@ _S6 = _Variant(
 # Mamba-2: x (..., H, P); dt (..., H); A (H,); B, C (..., H, N) (groups repeated); state
 # (..., H, P, N); one decay per head, (..., H, 1, 1).
 _SSD = _Variant(
-    lambda x, B: (*x.shape, B.shape[-1]),
     lambda dt, A: (dt * A)[..., None, None],
     lambda x, dt, B: (dt[..., None] * x)[..., None] * B[..., None, :],
     lambda h, C: jnp.einsum("...hpn,...hn->...hp", h, C),
     lambda dy, C: dy[..., None] * C[..., None, :],
     _ssd_grads,
 )
+
+
+def _state_shape(var: _Variant, x: Array, dt: Array, B: Array) -> tuple[int, ...]:
+    """Shape of the state h_t for step inputs x_t, dt_t, B_t: that of the drive b_t."""
+    return jax.eval_shape(var.drive, x, dt, B).shape
 
 
 def _carry_in(decay: Array, local: Array, *, reverse: bool) -> Array:
@@ -213,7 +215,7 @@ def _seq_fwd(var, x, dt, A, B, C):
         h, y = jax.lax.scan(step, h0, xs)
         return h, (y, h0)
 
-    h0 = jnp.zeros(var.state_shape(x[0, 0], B[0, 0]), x.dtype)
+    h0 = jnp.zeros(_state_shape(var, x[0, 0], dt[0, 0], B[0, 0]), x.dtype)
     _, (y, h0s) = jax.lax.scan(chunk, h0, (x, dt, B, C))
     return y, h0s
 
@@ -247,7 +249,7 @@ def _assoc_fwd(var, x, dt, A, B, C):
         # a_t, b_t are formed inside the step, so no (nc, K, Bt, ...) state tensor appears
         return jnp.exp(var.log_decay(dt, A)) * h + var.drive(x, dt, B)
 
-    h0 = jnp.zeros(var.state_shape(x[:, 0], B[:, 0]), x.dtype)
+    h0 = jnp.zeros(_state_shape(var, x[:, 0], dt[:, 0], B[:, 0]), x.dtype)
     if nc > 1:
         local, _ = _steps(lambda h, k, xs: (advance(h, *xs), None), h0, (x, dt, B))
         h0 = _carry_in(jnp.exp(var.log_decay(jnp.sum(dt, 1), A)), local, reverse=False)
@@ -334,7 +336,7 @@ def _linear_scan(
     if mode not in SCAN_MODES:
         raise ValueError(f"unknown scan mode {mode!r}; expected one of {SCAN_MODES}")
     batch = x.shape[0]
-    state_bytes = math.prod(var.state_shape(x[0, 0], B[0, 0])) * x.dtype.itemsize
+    state_bytes = math.prod(_state_shape(var, x[0, 0], dt[0, 0], B[0, 0])) * x.dtype.itemsize
     rows = _rows_per_block(state_bytes)
     if rows >= batch:
         return _scan_rows(var, x, dt, A, B, C, mode, reverse, checkpoint)
