@@ -278,6 +278,14 @@ def test_low_precision_inputs_scan_in_float32(mode):
     np.testing.assert_array_equal(np.asarray(y, np.float32), np.asarray(want.astype(jnp.bfloat16), np.float32))
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 8, 13, 16])
+def test_sum_halves_is_a_sum_over_any_length(n):
+    v = np.random.default_rng(n).normal(size=(2, n, 3, n))
+    for axis in (1, -1, 0):
+        got = ssm._sum_halves(jnp.asarray(v), axis)
+        np.testing.assert_allclose(np.asarray(got), v.sum(axis), rtol=1e-5, atol=1e-5)
+
+
 def test_default_mode_and_bad_mode():
     assert ssm.default_scan_mode("cpu") == "sequential"
     assert ssm.default_scan_mode("gpu") == ssm.default_scan_mode("tpu") == "associative"

@@ -102,9 +102,10 @@ def _combine(left: tuple[Array, Array], right: tuple[Array, Array]) -> tuple[Arr
 
 class _Variant(NamedTuple):
     """The per-step pieces of one scan variant, written with leading ``...`` so that they work on
-    single steps (Bt, ...) and on all chunks at once (nc, Bt, ...). Mamba-1's gradient sums are
-    multiply + sum forms: in its (N, D) layout einsums became transposed dots on CPU, 1.3-1.8x
-    slower (in the old (D, N) layout it was the other way round)."""
+    single steps (Bt, ...) and on all chunks at once (nc, Bt, ...). Mamba-1's gradient sums over
+    N are adds of halves (``_sum_halves``): in its (N, D) layout einsums over N became transposed
+    dots on CPU, 1.3-1.8x slower, and ``jnp.sum`` a slow YNNPACK reduce; its sum over the
+    contiguous D is an einsum (a plain matrix-vector product)."""
 
     log_decay: Callable[[Array, Array], Array]  # (dt_t, A) -> log a_t, broadcastable to h_t
     drive: Callable[[Array, Array, Array], Array]  # (x_t, dt_t, B_t) -> b_t
@@ -116,10 +117,21 @@ class _Variant(NamedTuple):
     grads: Callable[..., tuple[Array, Array, Array, Array]]
 
 
+def _sum_halves(v: Array, axis: int) -> Array:
+    """``jnp.sum(v, axis)`` as a tree of elementwise adds of halves. Inside a scan step XLA:CPU
+    (jax 0.10.2) sends a multiply + reduce to a YNNPACK fusion that cost 10-860 us a call for a
+    (1, N, D) state, 5-25x the arithmetic; adds fuse into the producer's loop instead."""
+    while (n := v.shape[axis]) > 1:
+        h = n // 2
+        cut = lambda a, b: jax.lax.slice_in_dim(v, a, b, axis=axis)  # noqa: E731
+        v = jnp.concatenate([cut(0, h) + cut(h, 2 * h), cut(2 * h, n)], axis)  # odd n: one left
+    return jnp.squeeze(v, axis)
+
+
 def _s6_grads(x, dt, A, B, g, q):
-    w = jnp.sum(g * B[..., None], -2)  # dL/d(dt_t x_t)
-    ddt = jnp.sum(q * A, -2) + w * x
-    return w * dt, ddt, q * dt[..., None, :], jnp.sum(g * (dt * x)[..., None, :], -1)
+    w = _sum_halves(g * B[..., None], -2)  # dL/d(dt_t x_t)
+    ddt = _sum_halves(q * A, -2) + w * x
+    return w * dt, ddt, q * dt[..., None, :], jnp.einsum("...nd,...d->...n", g, dt * x)
 
 
 def _ssd_grads(x, dt, A, B, g, q):
