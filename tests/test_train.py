@@ -12,6 +12,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from mambaplace_jax import config as cfg
@@ -62,7 +63,14 @@ def test_train_step_compiles_once_and_learns_shapes(tiny_city, tmp_path, stage):
 
 def test_two_devices_give_the_same_losses(tiny_city, tmp_path):
     assert len(jax.local_devices()) >= 2, "conftest forces 2 host devices"
-    config, it, graphdef, tx, state0 = _setup(tiny_city, tmp_path)
+    config, it, graphdef, _, state = _setup(tiny_city, tmp_path)
+    # Plain SGD rather than the loop's Adam: Adam divides each gradient by its own size, so the
+    # biases in front of a normalization (true gradient 0; rounding noise of ~1e-8 that differs
+    # with the batch split) would each move by a whole learning rate in a random direction.
+    # (Adam with eps=1e-4 still amplified the small real gradients past 1e-5.) SGD at 0.1 moves
+    # the step-2 and step-3 losses by 0.03-0.2, so an update lost on one path fails the test.
+    tx = optax.sgd(0.1)
+    state0 = steps.TrainState.create(state.params, state.rest, tx)
     batches = [next(it) for _ in range(3)]
     results = []
     for n in (1, 2):

@@ -73,9 +73,9 @@ def default_scan_mode(backend: str | None = None) -> str:
     """The scan mode used when ``mode=None``: ``"sequential"`` on CPU, ``"associative"`` elsewhere.
 
     Measured with ``benchmarks/scan_vs_attention.py`` (idle 2-core CPU, jax 0.10.2, fp32, B=8,
-    D=256, N=16, L=8..8192; BENCHMARKS.md): the two modes tie in forward+backward up to L=512
-    (associative 0.90-1.04x the sequential time) and stay within 1.2x beyond; the associative
-    forward is 1.2-1.7x slower from L=64 (two passes over every chunk) and its XLA fwd+bwd
+    D=256, N=16, L=8..8192; BENCHMARKS.md): the two modes tie in forward+backward up to L=1024
+    (associative 0.84-1.06x the sequential time) and stay within 1.15x beyond; the associative
+    forward is 1.3-1.7x slower from L=128 (two passes over every chunk) and its XLA fwd+bwd
     buffers are 1.07-1.8x larger from L=256 (550 vs 310 MiB at L=8192). So CPU stays
     "sequential". No accelerator was available for this measurement; there the associative
     mode's forward and reverse gradient scans are log-depth across chunks (what the mode is
