@@ -67,3 +67,14 @@ def test_device_check_dry_run(tmp_path):
     scan = json.loads((tmp_path / "scan_vs_attention.json").read_text())
     assert isinstance(scan, list) and scan
     assert json.loads((tmp_path / "env.json").read_text())["backend"] == "cpu"
+
+
+def test_profile_scan_names_the_scan_loops(tmp_path):
+    from benchmarks import profile_scan
+
+    out = tmp_path / "ops.json"
+    assert profile_scan.main(["--length", "8", "--batch", "2", "--d-inner", "8", "--d-state", "4",
+                              "--json", str(out)]) == 0
+    ops = json.loads(out.read_text())["ops"]
+    assert any(name.startswith("while") for name, _, _ in ops)  # the recompute / reverse scans
+    assert all(ms >= 0 and launches > 0 for _, ms, launches in ops)

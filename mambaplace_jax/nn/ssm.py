@@ -119,8 +119,9 @@ class _Variant(NamedTuple):
 
 def _sum_halves(v: Array, axis: int) -> Array:
     """``jnp.sum(v, axis)`` as a tree of elementwise adds of halves. Inside a scan step XLA:CPU
-    (jax 0.10.2) sends a multiply + reduce to a YNNPACK fusion that cost 10-860 us a call for a
-    (1, N, D) state, 5-25x the arithmetic; adds fuse into the producer's loop instead."""
+    (jax 0.10.2) sends a multiply + reduce to a YNNPACK fusion that cost 15-920 us a call for a
+    (1, N, D) state (benchmarks/profile_scan.py, BENCHMARKS.md); adds fuse into the producer's
+    loop instead, ~8x faster at (1, 128, 1024)."""
     while (n := v.shape[axis]) > 1:
         h = n // 2
         cut = lambda a, b: jax.lax.slice_in_dim(v, a, b, axis=axis)  # noqa: E731
