@@ -93,13 +93,6 @@ def _compute_dtype(*arrays: Array) -> jnp.dtype:
     return jnp.result_type(jnp.float32, *(a.dtype for a in arrays))
 
 
-def _combine(left: tuple[Array, Array], right: tuple[Array, Array]) -> tuple[Array, Array]:
-    """Compose two affine maps h -> a*h + b, earlier one on the left (S5 / axlearn operator)."""
-    a_l, b_l = left
-    a_r, b_r = right
-    return a_r * a_l, a_r * b_l + b_r
-
-
 class _Variant(NamedTuple):
     """The per-step pieces of one scan variant, written with leading ``...`` so that they work on
     single steps (Bt, ...) and on all chunks at once (nc, Bt, ...). Mamba-1's gradient sums over
@@ -168,10 +161,19 @@ def _state_shape(var: _Variant, x: Array, dt: Array, B: Array) -> tuple[int, ...
     return jax.eval_shape(var.drive, x, dt, B).shape
 
 
-def _carry_in(decay: Array, local: Array, *, reverse: bool) -> Array:
-    """What enters each chunk from its neighbours, given each chunk's map ``h -> decay*h + local``
-    (axis 0 indexes the chunks): an associative scan of the maps, shifted by one chunk."""
-    _, out = jax.lax.associative_scan(_combine, (decay, local), axis=0, reverse=reverse)
+def _carry_in(var: _Variant, A: Array, dt_sum: Array, local: Array, *, reverse: bool) -> Array:
+    """What enters each chunk from its neighbours, given each chunk's map ``h -> a*h + local``
+    with ``a = exp(log_decay(dt_sum, A))`` (axis 0 indexes the chunks): an associative scan of the
+    maps (the S5 / axlearn operator), shifted by one chunk. The maps carry their summed step sizes
+    rather than ``a``, so no (chunks, *state) decay tensor is stored, nor its scan levels: the
+    decay is formed inside each composition. (Mamba-1's summed dt is 1/N of its state; at
+    B=8, L=8192 the fwd+bwd's XLA temporaries fell from 414 to 333 MiB.)"""
+
+    def compose(earlier, later):  # in scan order, also when reverse
+        (s_e, b_e), (s_l, b_l) = earlier, later
+        return s_e + s_l, jnp.exp(var.log_decay(s_l, A)) * b_e + b_l
+
+    _, out = jax.lax.associative_scan(compose, (dt_sum, local), axis=0, reverse=reverse)
     zero = jnp.zeros_like(out[:1])
     return jnp.concatenate([out[1:], zero] if reverse else [zero, out[:-1]], axis=0)
 
@@ -265,7 +267,7 @@ def _assoc_fwd(var, x, dt, A, B, C):
     h0 = jnp.zeros(_state_shape(var, x[:, 0], dt[:, 0], B[:, 0]), x.dtype)
     if nc > 1:
         local, _ = _steps(lambda h, k, xs: (advance(h, *xs), None), h0, (x, dt, B))
-        h0 = _carry_in(jnp.exp(var.log_decay(jnp.sum(dt, 1), A)), local, reverse=False)
+        h0 = _carry_in(var, A, jnp.sum(dt, 1), local, reverse=False)
 
     def step(carry, k, xs):
         h, y = carry
@@ -288,7 +290,7 @@ def _assoc_bwd(var, x, dt, A, B, C, h0s, dy):
             return jnp.exp(var.log_decay(dt, A)) * (c + var.pull(dy, C)), None
 
         local, _ = _steps(step, c_in, (dt, C, dy), reverse=True)
-        c_in = _carry_in(jnp.exp(var.log_decay(jnp.sum(dt, 1), A)), local, reverse=True)
+        c_in = _carry_in(var, A, jnp.sum(dt, 1), local, reverse=True)
     # With every chunk's start state and incoming carry known, the chunks are independent.
     # (No batch_size of 1: lax.map would vmap a batch of one, 3-5x slower on CPU.)
     group = min(nc, _assoc_group())
