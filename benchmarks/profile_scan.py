@@ -1,12 +1,14 @@
 """Where the selective scan's time goes: per-op times of its compiled forward + backward.
 
-    python -m benchmarks.profile_scan [--length 256] [--batch 8] [--d-inner 256] [--d-state 16]
-                                      [--mode sequential] [--top 25] [--json OUT]
+    python -m benchmarks.profile_scan [--impl sequential] [--before OLD_SSM_PY] [--length 256]
+                                      [--batch 8] [--d-inner 256] [--d-state 16] [--top 25]
+                                      [--hlo FILE] [--json OUT]
 
-Runs ``jax.grad(sum(selective_scan(...)))`` under ``jax.profiler.trace`` and sums the trace's
-events per op (fusion, dot, while loop), so that a slow op can be found by name in the compiled
-HLO (``--hlo FILE`` writes it; each op's ``metadata op_name`` says which line of ``ssm.py`` it
-came from). Times are per call, summed over every step of the scan loops; a ``while`` row holds
+Builds the inputs and the impl as ``benchmarks/scan_vs_attention.py`` does (``--impl`` is one of
+its impls, ``*_before`` with ``--before``), runs ``jax.grad(sum(f(...)))`` under
+``jax.profiler.trace`` and sums the trace's events per op (fusion, dot, while loop), so that a
+slow op can be found by name in the compiled HLO (``--hlo FILE`` writes it; each op's
+``metadata op_name`` says which line of ``ssm.py`` it came from). Times are per call, summed over every step of the scan loops; a ``while`` row holds
 the ops inside it. Timings under the profiler are ~10-20 % slower than unprofiled ones.
 """
 
@@ -21,9 +23,8 @@ import tempfile
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from mambaplace_jax.nn import ssm
+from benchmarks.scan_vs_attention import ALL_IMPLS, _build
 
 
 def op_times(fn, args, calls: int = 5) -> dict[str, tuple[float, float]]:
@@ -49,34 +50,31 @@ def op_times(fn, args, calls: int = 5) -> dict[str, tuple[float, float]]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--impl", choices=ALL_IMPLS, default="sequential")
+    p.add_argument("--before", default=None, help="an older ssm.py for the *_before impls")
     p.add_argument("--length", type=int, default=256)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--d-inner", type=int, default=256)
     p.add_argument("--d-state", type=int, default=16)
-    p.add_argument("--mode", choices=ssm.SCAN_MODES, default="sequential")
+    p.add_argument("--heads", type=int, default=8, help="for --impl mha")
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--hlo", default=None, help="write the compiled HLO text here")
     p.add_argument("--json", default=None, help="write {config, ops: [[name, ms, launches]]}")
     a = p.parse_args(argv)
 
-    rng = np.random.default_rng(0)
-    b, n, d, length = a.batch, a.d_state, a.d_inner, a.length
-    f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
-    args = (f32(rng.normal(size=(b, length, d))), f32(rng.uniform(0.01, 0.1, (b, length, d))),
-            f32(-rng.uniform(0.5, 2.0, (d, n))), f32(rng.normal(size=(b, length, n))),
-            f32(rng.normal(size=(b, length, n))), f32(np.ones(d)))
-    loss = lambda *v: jnp.sum(ssm.selective_scan(*v, mode=a.mode))  # noqa: E731
-    grad = jax.jit(jax.grad(loss, argnums=tuple(range(6))))
+    f, args = _build(a.impl, a.length, a.batch, a.d_inner, a.d_state, a.heads, a.before)
+    grad = jax.jit(jax.grad(lambda *v: jnp.sum(f(*v)), argnums=tuple(range(len(args)))))
     if a.hlo:
-        with open(a.hlo, "w") as f:
-            f.write(grad.lower(*args).compile().as_text())
+        with open(a.hlo, "w") as out:
+            out.write(grad.lower(*args).compile().as_text())
     ops = sorted(op_times(grad, args).items(), key=lambda kv: -kv[1][0])
-    print(f"{a.mode} fwd+bwd, B={b} L={length} D={d} N={n}: ms per call, launches per call")
+    print(f"{a.impl} fwd+bwd, B={a.batch} L={a.length} D={a.d_inner} N={a.d_state}: "
+          "ms per call, launches per call")
     for name, (ms, launches) in ops[: a.top]:
         print(f"{ms:9.3f} ms {launches:7g}  {name}")
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump({"config": vars(a), "ops": [[k, ms, c] for k, (ms, c) in ops]}, f, indent=1)
+        with open(a.json, "w") as out:
+            json.dump({"config": vars(a), "ops": [[k, ms, c] for k, (ms, c) in ops]}, out, indent=1)
     return 0
 
 

@@ -328,7 +328,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     quick, dry = a.quick or a.dry_run, a.dry_run
     # --quick narrows only what was not given: paper rows of QUICK_PAPER only, no torch_compile
-    paper_rows = None if (a.family or a.stage or not a.quick) else {tuple(QUICK_PAPER)}
+    paper_rows = None if (a.family or a.stage or not a.quick) else {QUICK_PAPER}
     a.family, a.stage = a.family or list(FAMILIES), a.stage or list(STAGES)
     a.size = a.size or list(SIZES)
     a.impls = a.impls or (["jax", "torch_eager"] if quick else list(IMPLS))

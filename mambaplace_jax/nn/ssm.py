@@ -112,7 +112,7 @@ class _Variant(NamedTuple):
 
 def _sum_halves(v: Array, axis: int) -> Array:
     """``jnp.sum(v, axis)`` as a tree of elementwise adds of halves. Inside a scan step XLA:CPU
-    (jax 0.10.2) sends a multiply + reduce to a YNNPACK fusion that cost 15-920 us a call for a
+    (jax 0.10.2) sends a multiply + reduce to a YNNPACK fusion that cost 13-930 us a call for a
     (1, N, D) state (benchmarks/profile_scan.py, BENCHMARKS.md); adds fuse into the producer's
     loop instead, ~8x faster at (1, 128, 1024)."""
     while (n := v.shape[axis]) > 1:
