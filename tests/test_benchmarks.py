@@ -78,3 +78,15 @@ def test_profile_scan_names_the_scan_loops(tmp_path):
     ops = json.loads(out.read_text())["ops"]
     assert any(name.startswith("while") for name, _, _ in ops)  # the recompute / reverse scans
     assert all(ms >= 0 and launches > 0 for _, ms, launches in ops)
+
+
+def test_exp_step_times_every_exp_and_their_errors(tmp_path):
+    from benchmarks import exp_step
+
+    out = tmp_path / "exp.json"
+    assert exp_step.main(["--length", "4", "--batch", "2", "--d-inner", "8", "--d-state", "4",
+                          "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["exp"] for r in rows] == list(exp_step.EXPS)
+    assert all(r["step_loop_ms"] > 0 for r in rows)
+    assert all(0 < r["max_rel_error"] < 2 * 2.0**-24 for r in rows if "max_rel_error" in r)

@@ -200,18 +200,21 @@ def test_custom_vjp_matches_autodiff_across_chunks(variant, reverse, masked, dty
                 )
 
 
-def _largest_array(jaxpr) -> int:
-    """Elements of the largest value any equation of ``jaxpr`` makes, loop bodies included."""
-    sizes = [0]
+def _eqns(jaxpr):
+    """Every equation of ``jaxpr``, those of loop bodies and custom rules included."""
     for eqn in jaxpr.eqns:
-        sizes += [math.prod(v.aval.shape) for v in eqn.outvars if hasattr(v.aval, "shape")]
+        yield eqn
         for param in eqn.params.values():
             for sub in param if isinstance(param, (list, tuple)) else (param,):
                 if isinstance(sub, jex_core.ClosedJaxpr):
-                    sizes.append(_largest_array(sub.jaxpr))
+                    yield from _eqns(sub.jaxpr)
                 elif isinstance(sub, jex_core.Jaxpr):
-                    sizes.append(_largest_array(sub))
-    return max(sizes)
+                    yield from _eqns(sub)
+
+
+def _largest_array(jaxpr) -> int:
+    """Elements of the largest value any equation of ``jaxpr`` makes, loop bodies included."""
+    return max([0] + [math.prod(v.aval.shape) for e in _eqns(jaxpr) for v in e.outvars if hasattr(v.aval, "shape")])
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -284,6 +287,30 @@ def test_sum_halves_is_a_sum_over_any_length(n):
     for axis in (1, -1, 0):
         got = ssm._sum_halves(jnp.asarray(v), axis)
         np.testing.assert_allclose(np.asarray(got), v.sum(axis), rtol=1e-5, atol=1e-5)
+
+
+def test_exp_f32_is_exp_to_two_ulp():
+    v = np.concatenate([np.linspace(-87.3, 88.37, 1_000_001, dtype=np.float32),
+                        np.float32([-1e-30, -0.0, 1e-30, -3e-8, 5e-8])])
+    got = np.asarray(jax.jit(ssm._exp_f32)(jnp.asarray(v)), np.float64)
+    want = np.exp(v.astype(np.float64))
+    assert np.max(np.abs(got / want - 1)) < 2 * 2.0**-24  # measured 8.2e-8, as XLA's exp
+    assert ssm._exp_f32(jnp.float32(0.0)) == 1.0  # dt = 0: decay exactly 1
+    edges = np.asarray(ssm._exp_f32(jnp.float32([np.nan, -np.inf, -200.0, np.inf, 200.0])))
+    assert np.isnan(edges[0])  # NaN is not clipped away
+    bounds = np.float32([ssm._EXP_LO] * 2 + [ssm._EXP_HI] * 2).astype(np.float64)
+    np.testing.assert_allclose(edges[1:], np.exp(bounds), rtol=2 * 2.0**-24)  # saturates there
+    v = jnp.float32([-3.0, -0.5, 0.0, 2.0])
+    np.testing.assert_allclose(jax.vmap(jax.grad(ssm._exp_f32))(v), np.exp(np.float64(v)), rtol=2e-7)
+
+
+def test_decay_uses_exp_f32_on_cpu_in_float32_only():
+    dt, A = jnp.full((2, 4), 0.3), -jnp.ones((3, 4))
+    prims = lambda *a: {e.primitive.name for e in _eqns(jax.make_jaxpr(  # noqa: E731
+        lambda d, a: ssm._decay(ssm._S6, d, a))(*a).jaxpr)}
+    assert "exp" not in prims(dt, A) and "custom_jvp_call" in prims(dt, A)
+    with jax.enable_x64(True):
+        assert "exp" in prims(dt.astype(jnp.float64), A.astype(jnp.float64))
 
 
 def test_default_mode_and_bad_mode():

@@ -110,6 +110,43 @@ class _Variant(NamedTuple):
     grads: Callable[..., tuple[Array, Array, Array, Array]]
 
 
+# exp's float32 range here: below, float32's smallest normal number (XLA:CPU flushes subnormals
+# to zero anyway); above, 2^127.5, so that 2^k with k = round(v / ln 2) stays a normal float.
+_EXP_LO, _EXP_HI = -87.33654, 88.37626
+
+
+@jax.custom_jvp
+def _exp_f32(v: Array) -> Array:
+    """float32 ``exp`` as Cephes' ``expf`` computes it: v = k ln2 + r (Cody-Waite: k * 0.693359375
+    is exact), exp(r) = 1 + r + r^2 P(r) with P of degree 5, times 2^k built in the exponent bits.
+    Max relative error 8.2e-8 against float64 exp over [_EXP_LO, _EXP_HI], as XLA's own exp
+    (``benchmarks/exp_step.py``; ``tests/test_ssm.py`` holds it to 2 ulp); exactly 1 at 0; NaN
+    stays NaN; outside that range it saturates at the bounds' values (1.2e-38, 2.4e38) instead
+    of giving 0 or inf (a scan's log-decays are <= 0)."""
+    x = jnp.clip(v, _EXP_LO, _EXP_HI)  # keeps NaN (tested)
+    k = jnp.round(x * 1.44269504088896341)
+    r = (x - k * 0.693359375) + k * 2.12194440e-4
+    p = jnp.asarray(1.9875691500e-4, x.dtype)
+    for c in (1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1):
+        p = p * r + c
+    scale = jax.lax.bitcast_convert_type((k.astype(jnp.int32) + 127) << 23, jnp.float32)
+    return (p * (r * r) + r + 1.0) * scale
+
+
+_exp_f32.defjvps(lambda g, ans, v: g * ans)
+
+
+def _decay(var: _Variant, dt: Array, A: Array) -> Array:
+    """a_t = exp(log_decay(dt_t, A)). On CPU in float32 by ``_exp_f32``: XLA:CPU's exp (jax
+    0.10.2) cost 3x the rest of a Mamba-1 scan step, ``_exp_f32`` 1.5x (256 steps at B=8, D=256,
+    N=16: 17.6 ms with jnp.exp, 11.1 with ``_exp_f32``, 4.4 with no exp; ``benchmarks/exp_step.py``,
+    BENCHMARKS.md). Elsewhere (accelerators have a fast exp), and in float64, ``jnp.exp``."""
+    v = var.log_decay(dt, A)
+    if v.dtype == jnp.float32 and jax.default_backend() == "cpu":
+        return _exp_f32(v)
+    return jnp.exp(v)
+
+
 def _sum_halves(v: Array, axis: int) -> Array:
     """``jnp.sum(v, axis)`` as a tree of elementwise adds of halves. Inside a scan step XLA:CPU
     (jax 0.10.2) sends a multiply + reduce to a YNNPACK fusion that cost 13-930 us a call for a
@@ -171,7 +208,7 @@ def _carry_in(var: _Variant, A: Array, dt_sum: Array, local: Array, *, reverse: 
 
     def compose(earlier, later):  # in scan order, also when reverse
         (s_e, b_e), (s_l, b_l) = earlier, later
-        return s_e + s_l, jnp.exp(var.log_decay(s_l, A)) * b_e + b_l
+        return s_e + s_l, _decay(var, s_l, A) * b_e + b_l
 
     _, out = jax.lax.associative_scan(compose, (dt_sum, local), axis=0, reverse=reverse)
     zero = jnp.zeros_like(out[:1])
@@ -193,7 +230,7 @@ def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
 
     def recompute(h, xs):
         x, dt, B, C, dy = xs
-        h_new = jnp.exp(var.log_decay(dt, A)) * h + var.drive(x, dt, B)
+        h_new = _decay(var, dt, A) * h + var.drive(x, dt, B)
         (dC,) = jax.vjp(lambda C: var.readout(h_new, C), C)[1](dy)
         return h_new, (h, dC)
 
@@ -204,7 +241,7 @@ def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
         x, dt, B, C, dy, h_prev = xs
         # exp again rather than a stored a_t: on CPU reading a (K, Bt, *state) tensor back cost
         # more than the exp
-        a = jnp.exp(var.log_decay(dt, A))
+        a = _decay(var, dt, A)
         g = c + var.pull(dy, C)
         c = a * g
         # dL/d(log a_t) = g_t a_t h_{t-1}, formed from h_{t-1} (h_t - b_t would cancel)
@@ -223,7 +260,7 @@ def _seq_fwd(var, x, dt, A, B, C):
     # vectorising the discretization over a chunk, whose (K, Bt, D, N) tensors leave the cache.
     def step(h, xs):
         x, dt, B, C = xs
-        h = jnp.exp(var.log_decay(dt, A)) * h + var.drive(x, dt, B)
+        h = _decay(var, dt, A) * h + var.drive(x, dt, B)
         return h, var.readout(h, C)
 
     def chunk(h0, xs):
@@ -262,7 +299,7 @@ def _assoc_fwd(var, x, dt, A, B, C):
 
     def advance(h, x, dt, B):
         # a_t, b_t are formed inside the step, so no (nc, K, Bt, ...) state tensor appears
-        return jnp.exp(var.log_decay(dt, A)) * h + var.drive(x, dt, B)
+        return _decay(var, dt, A) * h + var.drive(x, dt, B)
 
     h0 = jnp.zeros(_state_shape(var, x[:, 0], dt[:, 0], B[:, 0]), x.dtype)
     if nc > 1:
@@ -287,7 +324,7 @@ def _assoc_bwd(var, x, dt, A, B, C, h0s, dy):
         # scan, right to left) what comes in from the later chunks.
         def step(c, k, xs):
             dt, C, dy = xs
-            return jnp.exp(var.log_decay(dt, A)) * (c + var.pull(dy, C)), None
+            return _decay(var, dt, A) * (c + var.pull(dy, C)), None
 
         local, _ = _steps(step, c_in, (dt, C, dy), reverse=True)
         c_in = _carry_in(var, A, jnp.sum(dt, 1), local, reverse=True)
@@ -454,7 +491,7 @@ def selective_scan_step(
     """
     cdt = _compute_dtype(h, x, delta, A, B, C, D)
     x_, delta, A, B, C, D, h = (v.astype(cdt) for v in (x, delta, A, B, C, D, h))
-    h = jnp.exp(_S6.log_decay(delta, A.T)) * jnp.swapaxes(h, -1, -2) + _S6.drive(x_, delta, B)
+    h = _decay(_S6, delta, A.T) * jnp.swapaxes(h, -1, -2) + _S6.drive(x_, delta, B)
     y = _S6.readout(h, C) + D * x_
     return y.astype(x.dtype), jnp.swapaxes(h, -1, -2)  # the scan's (N, D) layout, as (D, N)
 
@@ -529,6 +566,6 @@ def selective_scan_ssd_step(
     cdt = _compute_dtype(h, x, dt, A, B, C, D)
     x_, dt, A, B, C, D, h = (v.astype(cdt) for v in (x, dt, A, B, C, D, h))
     B, C = _repeat_groups(B, x_.shape[-2]), _repeat_groups(C, x_.shape[-2])
-    h = jnp.exp(_SSD.log_decay(dt, A)) * h + _SSD.drive(x_, dt, B)
+    h = _decay(_SSD, dt, A) * h + _SSD.drive(x_, dt, B)
     y = _SSD.readout(h, C) + D[:, None] * x_
     return y.astype(x.dtype), h
