@@ -76,7 +76,9 @@ def default_scan_mode(backend: str | None = None) -> str:
     D=256, N=16, L=8..8192; BENCHMARKS.md): the two modes tie in forward+backward up to L=1024
     (associative 0.84-1.06x the sequential time) and stay within 1.15x beyond; the associative
     forward is 1.3-1.7x slower from L=128 (two passes over every chunk) and its XLA fwd+bwd
-    buffers are 1.07-1.5x larger from L=256 (469 vs 310 MiB at L=8192). So CPU stays
+    buffers are 1.07-1.5x larger from L=256 (469 vs 310 MiB at L=8192). Since the decays use
+    ``_exp_f32`` the sequential forward is 1.2-1.8x faster and the associative one is not, so its
+    forward is 1.4-1.9x slower from L=64 (an AVX2 VM; BENCHMARKS.md). So CPU stays
     "sequential". No accelerator was available for this measurement; there the associative
     mode's forward and reverse gradient scans are log-depth across chunks (what the mode is
     for), so accelerators default to "associative".
