@@ -22,7 +22,8 @@ import numpy as np
 from benchmarks.train_step import loadavg, versions
 from mambaplace_jax.nn import ssm
 
-EXPS = {"jnp.exp": jnp.exp, "ssm._exp_f32": ssm._exp_f32, "none (1 + v)": lambda v: 1 + v}
+NO_EXP = "none (1 + v)"  # the step's floor: no exp, and no error to measure
+EXPS = {"jnp.exp": jnp.exp, "ssm._exp_f32": ssm._exp_f32, NO_EXP: lambda v: 1 + v}
 
 
 def step_ms(exp, dt, A, b, reps: int = 20) -> float:
@@ -62,7 +63,7 @@ def main(argv=None) -> int:
     rows, load = [], loadavg()
     for name, exp in EXPS.items():
         row = {"exp": name, "step_loop_ms": step_ms(exp, dt, A, b)}
-        if name != "none (1 + v)":
+        if name != NO_EXP:
             row["max_rel_error"] = max_rel_error(exp)
         rows.append(row)
         print(json.dumps(row), flush=True)

@@ -214,7 +214,8 @@ def _eqns(jaxpr):
 
 def _largest_array(jaxpr) -> int:
     """Elements of the largest value any equation of ``jaxpr`` makes, loop bodies included."""
-    return max([0] + [math.prod(v.aval.shape) for e in _eqns(jaxpr) for v in e.outvars if hasattr(v.aval, "shape")])
+    outs = [v for e in _eqns(jaxpr) for v in e.outvars if hasattr(v.aval, "shape")]
+    return max([0] + [math.prod(v.aval.shape) for v in outs])
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -305,9 +306,11 @@ def test_exp_f32_is_exp_to_two_ulp():
 
 
 def test_decay_uses_exp_f32_on_cpu_in_float32_only():
+    def prims(dt, A):
+        jaxpr = jax.make_jaxpr(functools.partial(ssm._decay, ssm._S6))(dt, A).jaxpr
+        return {e.primitive.name for e in _eqns(jaxpr)}
+
     dt, A = jnp.full((2, 4), 0.3), -jnp.ones((3, 4))
-    prims = lambda *a: {e.primitive.name for e in _eqns(jax.make_jaxpr(  # noqa: E731
-        lambda d, a: ssm._decay(ssm._S6, d, a))(*a).jaxpr)}
     assert "exp" not in prims(dt, A) and "custom_jvp_call" in prims(dt, A)
     with jax.enable_x64(True):
         assert "exp" in prims(dt.astype(jnp.float64), A.astype(jnp.float64))

@@ -1,4 +1,4 @@
-import jax, jax.numpy as jnp
+import jax.numpy as jnp
 def apply(name, pn):
     if name == "base":
         return
