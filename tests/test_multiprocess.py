@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import XLA_TEST_FLAGS, XLA_TWO_DEVICE_FLAGS
 
 from mambaplace_jax import parallel
 from mambaplace_jax.data import store, text
@@ -23,7 +24,7 @@ from mambaplace_jax.data.split_view import SplitData
 from mambaplace_jax.errors import UserError
 
 REPO = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": ""}
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": XLA_TEST_FLAGS}
 
 
 def test_the_rows_of_each_process_make_up_the_global_batch(tiny_city):
@@ -113,7 +114,7 @@ def _wait_for_step(ckdir, step, procs, timeout=600):
 def test_two_processes_train_as_one_with_two_devices_and_resume_exactly(tiny_city, tmp_path):
     one = tmp_path / "one"
     subprocess.run(_cmd(one, tiny_city), check=True, capture_output=True,
-                   env={**ENV, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+                   env={**ENV, "XLA_FLAGS": XLA_TWO_DEVICE_FLAGS})
     two = tmp_path / "two"
     codes, errs = _wait(_start_two(two, tiny_city))
     assert codes == [0, 0], errs[0][-2000:] + errs[1][-2000:]

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import XLA_TEST_FLAGS
 
 from mambaplace_jax.nn.pool import max_pool
 
@@ -88,7 +89,7 @@ for family, stage in [("mambaplace", "coarse"), ("text2loc", "coarse"),
     out[family + "-" + stage] = losses
 print(json.dumps(out))
 """
-    env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": ""}
+    env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": XLA_TEST_FLAGS}
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          cwd=tmp_path, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]

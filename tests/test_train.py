@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import XLA_TEST_FLAGS
 
 from mambaplace_jax import config as cfg
 from mambaplace_jax.data import store
@@ -112,7 +113,7 @@ def _wait_for_a_checkpoint(ckdir, proc):
 def test_killed_and_terminated_runs_resume_to_identical_parameters(tiny_city, tmp_path):
     """SIGKILL at any moment, and SIGTERM (a checkpoint is saved, exit 4), both resume exactly."""
     # One device (so a persistent compile cache is safe: see conftest), shared by the three runs.
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "",
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": XLA_TEST_FLAGS,
            "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla-cache"),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
     full = tmp_path / "full"
