@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.max_pool import timed
 from benchmarks.train_step import loadavg, versions
 from mambaplace_jax.nn import ssm
 
@@ -33,13 +32,7 @@ def step_ms(exp, dt, A, b, reps: int = 20) -> float:
         return h, h[:, 0]
 
     f = jax.jit(lambda dt, b: jax.lax.scan(step, jnp.zeros((dt.shape[1],) + A.shape), (dt, b))[1])
-    jax.block_until_ready(f(dt, b))
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(dt, b))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+    return timed(f, dt, b, reps=reps)
 
 
 def max_rel_error(exp) -> float:
