@@ -86,10 +86,13 @@ def test_two_devices_give_the_same_losses(tiny_city, tmp_path):
     np.testing.assert_allclose(results[0], results[1], rtol=1e-5, atol=1e-5)
 
 
+_STEPS = 6  # of the runs _train_cmd starts: a checkpoint every 2 steps
+
+
 def _train_cmd(workdir, data, *extra):
     return [sys.executable, str(REPO / "train.py"), "--stage", "coarse", "--config",
             str(REPO / "configs/tiny.py"), "--workdir", str(workdir), "--data", str(data),
-            "--config.train.coarse.checkpoint_every=2", "--config.train.max_steps=10",
+            "--config.train.coarse.checkpoint_every=2", f"--config.train.max_steps={_STEPS}",
             "--config.data.prefetch=0", *extra]
 
 
@@ -112,10 +115,11 @@ def _wait_for_a_checkpoint(ckdir, proc):
 
 def test_killed_and_terminated_runs_resume_to_identical_parameters(tiny_city, tmp_path):
     """SIGKILL at any moment, and SIGTERM (a checkpoint is saved, exit 4), both resume exactly."""
-    # One device (so a persistent compile cache is safe: see conftest), shared by the three runs.
+    # One device (so a persistent compile cache is safe: see conftest), shared by the five runs;
+    # every program cached, the fast ones too: a run after the first took 12.9 s instead of 15.2.
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": XLA_TEST_FLAGS,
            "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla-cache"),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     full = tmp_path / "full"
     subprocess.run(_train_cmd(full, tiny_city), check=True, env=env, capture_output=True)
 
@@ -142,7 +146,7 @@ def test_killed_and_terminated_runs_resume_to_identical_parameters(tiny_city, tm
     _, err = proc.communicate()
     assert proc.returncode == 4, err[-2000:]
     stopped_at = int(err.split("stopped by SIGTERM at coarse step ")[1].split(";")[0])
-    assert stopped_at < 10 and stopped_at in Checkpointer(
+    assert stopped_at < _STEPS and stopped_at in Checkpointer(
         str(termed / "checkpoints" / "coarse")).steps()
     r = subprocess.run(_train_cmd(termed, tiny_city, "--resume"), env=env, capture_output=True,
                        text=True)

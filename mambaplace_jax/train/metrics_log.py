@@ -22,9 +22,7 @@ class MetricsLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tb = None
         if tensorboard and enabled:
-            from tensorboardX import SummaryWriter  # light, no TensorFlow needed
-
-            self._tb = SummaryWriter(str(Path(workdir) / "tensorboard"))
+            self._tb = _summary_writer(Path(workdir) / "tensorboard")
 
     def write(self, row: dict[str, Any]) -> None:
         """``row`` must hold ``step`` and ``stage``; other numeric entries become scalars."""
@@ -48,6 +46,25 @@ class MetricsLog:
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+
+
+def _summary_writer(logdir: Path):
+    """A tensorboardX ``SummaryWriter`` (no TensorFlow needed), imported without torch.
+
+    tensorboardX imports torch whenever it is installed, only to accept torch tensors; that was
+    1.5 of its 1.9 s of import per run. Scalars are all this log writes, so while tensorboardX
+    is imported ``import torch`` fails (``sys.modules[name] = None``) unless torch already is."""
+    import sys
+
+    blocked = "torch" not in sys.modules
+    if blocked:
+        sys.modules["torch"] = None
+    try:
+        from tensorboardX import SummaryWriter
+    finally:
+        if blocked:
+            del sys.modules["torch"]
+    return SummaryWriter(str(logdir))
 
 
 def plot_curves(rows: list[dict], out_png: str | os.PathLike, *, stage: str) -> None:
