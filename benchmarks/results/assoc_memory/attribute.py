@@ -2,10 +2,8 @@
 
     python benchmarks/results/assoc_memory/attribute.py [L] > benchmarks/results/assoc_memory/L2048.txt
 
-Compiles ``jax.grad`` of ``sum(selective_scan(...))`` over all six inputs at B=8, D=256, N=16
-(``benchmarks/scan_vs_attention.py``'s inputs), each mode in a fresh subprocess with
-``--xla_dump_to``, and lists every value of at least 1 MiB in XLA's preallocated temporary
-buffer by offset: values at the same offset were live at different times, so the highest
+Compiles ``mem.py``'s fwd+bwd, each mode in a fresh subprocess with ``--xla_dump_to``, and
+lists every value of at least 1 MiB in XLA's preallocated temporary buffer by offset: values at the same offset were live at different times, so the highest
 offset + size is the buffer's size (``memory_analysis().temp_size_in_bytes``).
 """
 
@@ -16,29 +14,16 @@ import subprocess
 import sys
 import tempfile
 
-REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-
-WORKER = """
-import sys, jax, jax.numpy as jnp
-from mambaplace_jax.nn import ssm
-L, mode = int(sys.argv[1]), sys.argv[2]
-k = jax.random.split(jax.random.key(0), 5)
-x = jax.random.normal(k[0], (8, L, 256))
-delta = jax.nn.softplus(jax.random.normal(k[1], (8, L, 256)) - 2.0)
-A = -jnp.exp(jax.random.normal(k[2], (256, 16)))
-B, C = jax.random.normal(k[3], (8, L, 16)), jax.random.normal(k[4], (8, L, 16))
-f = jax.grad(lambda *v: jnp.sum(ssm.selective_scan(*v, mode=mode)), argnums=tuple(range(6)))
-m = jax.jit(f).lower(x, delta, A, B, C, jnp.ones((256,))).compile().memory_analysis()
-print(f"temp {m.temp_size_in_bytes / 2**20:.1f} MiB, outputs {m.output_size_in_bytes / 2**20:.1f} MiB")
-"""
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.abspath(os.path.join(HERE, "..", "..", ".."))
 
 
 def main(length: int) -> None:
     for mode in ("sequential", "associative"):
         with tempfile.TemporaryDirectory() as dump:
             env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": f"--xla_dump_to={dump}"}
-            r = subprocess.run([sys.executable, "-c", WORKER, str(length), mode], env=env,
-                               cwd=REPO, capture_output=True, text=True, check=True)
+            r = subprocess.run([sys.executable, os.path.join(HERE, "mem.py"), str(length), mode],
+                               env=env, cwd=REPO, capture_output=True, text=True, check=True)
             print(f"== {mode}, L={length}: {r.stdout.strip()}")
             (path,) = glob.glob(f"{dump}/*jit__lambda*after_optimizations-buffer-assignment.txt")
             hlo = open(path.replace("-buffer-assignment", "")).read()

@@ -1,17 +1,62 @@
-"""XLA temporaries / outputs of the scan fwd+bwd at B=8, D=256, N=16: python benchmarks/results/assoc_memory/mem.py L [mode ...]"""
-import sys, os
-import jax, jax.numpy as jnp
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-from mambaplace_jax.nn import ssm
-L = int(sys.argv[1]); modes = sys.argv[2:] or ["sequential", "associative"]
-b, d, n = 8, 256, 16
-k = jax.random.split(jax.random.key(0), 5)
-x = jax.random.normal(k[0], (b, L, d))
-delta = jax.nn.softplus(jax.random.normal(k[1], (b, L, d)) - 2.0)
-A = -jnp.exp(jax.random.normal(k[2], (d, n)))
-B = jax.random.normal(k[3], (b, L, n)); C = jax.random.normal(k[4], (b, L, n)); D = jnp.ones((d,))
-for mode in modes:
+"""XLA memory of the scan's fwd+bwd at B=8, D=256, N=16 (``benchmarks/scan_vs_attention.py``'s
+inputs): ``jax.grad`` of ``sum(selective_scan(...))`` over all six inputs.
+
+    python benchmarks/results/assoc_memory/mem.py L [MODE ...]          # temporaries, outputs
+    python benchmarks/results/assoc_memory/mem.py --rows R L MODE       # R batch rows per block,
+                                                                        # temps + outputs and time
+"""
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", ".."))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from mambaplace_jax.nn import ssm  # noqa: E402
+
+
+def compiled(length: int, mode: str):
+    k = jax.random.split(jax.random.key(0), 5)
+    x = jax.random.normal(k[0], (8, length, 256))
+    delta = jax.nn.softplus(jax.random.normal(k[1], (8, length, 256)) - 2.0)
+    A = -jnp.exp(jax.random.normal(k[2], (256, 16)))
+    B, C = jax.random.normal(k[3], (8, length, 16)), jax.random.normal(k[4], (8, length, 16))
+    args = (x, delta, A, B, C, jnp.ones((256,)))
     f = jax.grad(lambda *v: jnp.sum(ssm.selective_scan(*v, mode=mode)), argnums=tuple(range(6)))
-    c = jax.jit(f).lower(x, delta, A, B, C, D).compile()
-    m = c.memory_analysis()
-    print(mode, L, "temp MiB %.1f out %.1f arg %.1f" % (m.temp_size_in_bytes/2**20, m.output_size_in_bytes/2**20, m.argument_size_in_bytes/2**20))
+    return jax.jit(f).lower(*args).compile(), args
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("length", type=int)
+    p.add_argument("modes", nargs="*", default=["sequential", "associative"])
+    p.add_argument("--rows", type=int, help="batch rows per block (ssm._BLOCK_BYTES); also time")
+    a = p.parse_args()
+    if a.rows:
+        ssm._BLOCK_BYTES = a.rows * 16 * 256 * 4  # one row's (N, D) fp32 state
+    for mode in a.modes:
+        c, args = compiled(a.length, mode)
+        m = c.memory_analysis()
+        mib = lambda n: n / 2**20  # noqa: E731
+        if not a.rows:
+            print(f"{mode} {a.length} temp MiB {mib(m.temp_size_in_bytes):.1f} "
+                  f"out {mib(m.output_size_in_bytes):.1f} arg {mib(m.argument_size_in_bytes):.1f}")
+            continue
+        jax.block_until_ready(c(*args))
+        ts = []
+        while len(ts) < 5 or (sum(ts) < 2 and len(ts) < 30):
+            t = time.perf_counter()
+            jax.block_until_ready(c(*args))
+            ts.append(time.perf_counter() - t)
+        print(f"{mode} L={a.length} rows={a.rows} "
+              f"xla_MiB={mib(m.temp_size_in_bytes + m.output_size_in_bytes):.1f} "
+              f"fwdbwd_ms={statistics.median(ts) * 1e3:.2f}")
+
+
+if __name__ == "__main__":
+    main()
