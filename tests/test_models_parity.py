@@ -221,7 +221,7 @@ def _train_loss_and_grads(cfg, stage, ref, model, batch):
         return loss, nnx.state(m, nnx.Not(nnx.Param))
 
     (loss, new_rest), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(params)
-    return (float(loss_t), grads_t, stats_t), (float(loss), grads, new_rest)
+    return (float(loss_t.detach()), grads_t, stats_t), (float(loss), grads, new_rest)
 
 
 def _lookup(tree, path):
