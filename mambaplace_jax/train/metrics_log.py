@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -54,8 +55,6 @@ def _summary_writer(logdir: Path):
     tensorboardX imports torch whenever it is installed, only to accept torch tensors; that was
     1.5 of its 1.9 s of import per run. Scalars are all this log writes, so while tensorboardX
     is imported ``import torch`` fails (``sys.modules[name] = None``) unless torch already is."""
-    import sys
-
     blocked = "torch" not in sys.modules
     if blocked:
         sys.modules["torch"] = None

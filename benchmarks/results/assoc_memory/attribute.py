@@ -3,8 +3,9 @@
     python benchmarks/results/assoc_memory/attribute.py [L] > benchmarks/results/assoc_memory/L2048.txt
 
 Compiles ``mem.py``'s fwd+bwd, each mode in a fresh subprocess with ``--xla_dump_to``, and
-lists every value of at least 1 MiB in XLA's preallocated temporary buffer by offset: values at the same offset were live at different times, so the highest
-offset + size is the buffer's size (``memory_analysis().temp_size_in_bytes``).
+lists every value of at least 1 MiB in XLA's preallocated temporary buffer by offset: values at
+the same offset were live at different times, so the highest offset + size is the buffer's size
+(``memory_analysis().temp_size_in_bytes``).
 """
 
 import glob

@@ -1,5 +1,5 @@
-"""XLA memory of the scan's fwd+bwd at B=8, D=256, N=16 (``benchmarks/scan_vs_attention.py``'s
-inputs): ``jax.grad`` of ``sum(selective_scan(...))`` over all six inputs.
+"""XLA memory of the scan's fwd+bwd at B=8, D=256, N=16: ``jax.grad`` of ``sum(selective_scan)``
+over all six inputs, built by ``benchmarks/scan_vs_attention.py``'s ``_build``.
 
     python benchmarks/results/assoc_memory/mem.py L [MODE ...]          # temporaries, outputs
     python benchmarks/results/assoc_memory/mem.py --rows R L MODE       # R batch rows per block,
@@ -17,17 +17,13 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from benchmarks.scan_vs_attention import _build  # noqa: E402
 from mambaplace_jax.nn import ssm  # noqa: E402
 
 
 def compiled(length: int, mode: str):
-    k = jax.random.split(jax.random.key(0), 5)
-    x = jax.random.normal(k[0], (8, length, 256))
-    delta = jax.nn.softplus(jax.random.normal(k[1], (8, length, 256)) - 2.0)
-    A = -jnp.exp(jax.random.normal(k[2], (256, 16)))
-    B, C = jax.random.normal(k[3], (8, length, 16)), jax.random.normal(k[4], (8, length, 16))
-    args = (x, delta, A, B, C, jnp.ones((256,)))
-    f = jax.grad(lambda *v: jnp.sum(ssm.selective_scan(*v, mode=mode)), argnums=tuple(range(6)))
+    fwd, args = _build(mode, length, batch=8, d_inner=256, d_state=16, heads=1)
+    f = jax.grad(lambda *v: jnp.sum(fwd(*v)), argnums=tuple(range(len(args))))
     return jax.jit(f).lower(*args).compile(), args
 
 
