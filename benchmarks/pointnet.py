@@ -93,6 +93,8 @@ def measure(cells: int, reps: int, cases, layouts=("compact", "padded")) -> list
                 t0 = time.perf_counter()
                 step = jax.jit(fns[case]).lower(params, rest, *args, slots).compile()
                 row["compile_s"] = time.perf_counter() - t0
+                mem = step.memory_analysis()  # XLA's own buffers: what the case needs
+                row["xla_temp_mib"] = mem.temp_size_in_bytes / 2**20 if mem is not None else None
                 jax.block_until_ready(step(params, rest, *args, slots))
                 times = []
                 for _ in range(reps):

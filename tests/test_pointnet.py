@@ -284,16 +284,10 @@ def _forward(model, xyz, rgb, mask, starts, train=False):
     return _jit_forward(model, jnp.asarray(xyz), jnp.asarray(rgb), jnp.asarray(mask), jnp.asarray(starts), train=train)
 
 
-def _check_against_torch(dtype, train, tol, random_start):
-    torch = pytest.importorskip("torch")
-    npdt = np.float64 if dtype == jnp.float64 else np.float32
-    tdt = torch.float64 if dtype == jnp.float64 else torch.float32
-    model = _make_model(dtype)
-    mods = _torch_modules(model, torch)
-    _set_train(mods, train)
-    # Two cells: cell 0 has 4 objects, cell 1 has 3 real objects and a padding slot in the MIDDLE.
-    # (With only 2 objects a cell's train-mode BatchNorm batches get so small that torch fp32 itself
-    # drifts ~1e-3 from fp64; 3+ objects keep fp32 conditioning at ~1e-5.)
+def _two_cells(npdt, random_start):
+    """Two cells: cell 0 has 4 objects, cell 1 has 3 real objects and a padding slot in the MIDDLE.
+    (With only 2 objects a cell's train-mode BatchNorm batches get so small that torch fp32 itself
+    drifts ~1e-3 from fp64; 3+ objects keep fp32 conditioning at ~1e-5.)"""
     g, o, p = 2, 4, 64
     xyz, rgb = _objects(g * o, p, seed=3, dtype=npdt)
     xyz, rgb = xyz.reshape(g, o, p, 3), rgb.reshape(g, o, p, 3)
@@ -303,11 +297,29 @@ def _check_against_torch(dtype, train, tol, random_start):
         starts = np.asarray(pn.random_fps_start(jax.random.key(5), (g, o), p))
     else:
         starts = np.zeros((3, g, o), np.int64)
-    got = _forward(model, xyz, rgb, mask, starts, train)
-    for c in range(g):
+    return xyz, rgb, mask, starts
+
+
+def _torch_cells(mods, xyz, rgb, mask, starts, torch):
+    """The torch reference's outputs for each cell's real objects: [(keep, outputs)]."""
+    tdt = torch.float64 if xyz.dtype == np.float64 else torch.float32
+    out = []
+    for c in range(mask.shape[0]):
         keep = np.nonzero(mask[c])[0]
-        want = torch_reference(mods, torch.tensor(xyz[c, keep], dtype=tdt), torch.tensor(rgb[c, keep], dtype=tdt),
-                               starts[:, c, keep], torch)
+        out.append((keep, torch_reference(mods, torch.tensor(xyz[c, keep], dtype=tdt),
+                                          torch.tensor(rgb[c, keep], dtype=tdt), starts[:, c, keep], torch)))
+    return out
+
+
+def _check_against_torch(dtype, train, tol, random_start):
+    torch = pytest.importorskip("torch")
+    npdt = np.float64 if dtype == jnp.float64 else np.float32
+    model = _make_model(dtype)
+    mods = _torch_modules(model, torch)
+    _set_train(mods, train)
+    xyz, rgb, mask, starts = _two_cells(npdt, random_start)
+    got = _forward(model, xyz, rgb, mask, starts, train)
+    for c, (keep, want) in enumerate(_torch_cells(mods, xyz, rgb, mask, starts, torch)):
         for k, v in want.items():
             assert got[k].dtype == dtype
             np.testing.assert_allclose(np.asarray(got[k][c, keep]), v.detach().numpy(), rtol=tol, atol=tol, err_msg=k)
@@ -328,6 +340,55 @@ def test_network_matches_torch_fp32(train):
 def test_network_matches_torch_fp64(train):
     with jax.enable_x64(True):
         _check_against_torch(jnp.float64, train, 1e-10, random_start=True)
+
+
+@pytest.mark.torch
+@pytest.mark.parametrize("train", [False, True], ids=["eval", "train"])
+def test_parameter_gradients_match_torch_fp64(train, monkeypatch):
+    """The gradient of every parameter equals autograd through the torch reference, with one
+    object per block: several checkpointed blocks, whose backward re-runs each block's MLP, and
+    the BatchNorm-after-max rewrite. (Keeping the blocks' maxima for the backward instead of
+    recomputing them fails here: benchmarks/results/pointnet_save_residuals.)"""
+    torch = pytest.importorskip("torch")
+    monkeypatch.setattr(pn, "BLOCK_VALUES", 1)
+    rng = np.random.default_rng(8)
+    with jax.enable_x64(True):
+        model = _make_model(jnp.float64)
+        mods = _torch_modules(model, torch)
+        _set_train(mods, train)
+        xyz, rgb, mask, starts = _two_cells(np.float64, random_start=True)
+        sizes = dict(features0=1024, features1=512, features2=256, class_logits=22, color_logits=8)
+        w = {k: rng.normal(size=n) for k, n in sizes.items()}
+        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+        @jax.jit
+        def grads(params, xyz, rgb, mask, starts):
+            def loss(params):  # padded objects' outputs are zeros
+                out = nnx.merge(graphdef, params, rest, copy=True)(
+                    xyz, rgb, object_mask=mask, fps_start=starts, train=train)
+                return sum(jnp.sum(out[k] * w[k]) for k in w)
+
+            return jax.grad(loss)(params)
+
+        got = nnx.merge(graphdef, grads(params, *map(jnp.asarray, (xyz, rgb, mask, starts))), rest)
+    loss = sum((out[k] * torch.tensor(w[k])).sum()
+               for _, out in _torch_cells(mods, xyz, rgb, mask, starts, torch) for k in w)
+    loss.backward()
+
+    def check(linear, bn, want_linear, want_bn, where):
+        pairs = [(linear.kernel, want_linear.weight.grad.T, "kernel"), (linear.bias, want_linear.bias.grad, "bias")]
+        if bn is not None:
+            pairs += [(bn.weight, want_bn.weight.grad, "bn.weight"), (bn.bias, want_bn.bias.grad, "bn.bias")]
+        for v, want, name in pairs:
+            np.testing.assert_allclose(np.asarray(v.get_value()), want.numpy(), rtol=1e-10, atol=1e-10,
+                                       err_msg=f"{where} {name}")
+
+    mlps = [sa.point_conv.local_nn for sa in (got.sa1, got.sa2, got.sa3)] + [got.ga.mlp]
+    for i, (mlp, blocks) in enumerate(zip(mlps, mods["sa"] + [mods["ga"]])):
+        for j, (layer, block) in enumerate(zip(mlp.layers, blocks)):
+            check(layer.linear, layer.bn, block[0], block[1], f"mlp {i} layer {j}")
+    for name, key in [("lin1", "lin1"), ("lin2", "lin2"), ("class_classifier", "cls"), ("color_classifier", "col")]:
+        check(getattr(got, name), None, mods[key], None, name)
 
 
 @pytest.mark.parametrize("train", [False, True], ids=["eval", "train"])
