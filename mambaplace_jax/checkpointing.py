@@ -73,6 +73,26 @@ def _shape_dtype(x) -> jax.ShapeDtypeStruct:
     return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
 
+def _check_fit(where: str, saved: Any, target: Any) -> None:
+    """Raise ``ValueError`` naming the first array of ``target`` (a tree of ShapeDtypeStructs)
+    that ``saved`` (Orbax's metadata of the item) lacks, has with another shape, or has extra.
+    Checked before reading, so that a misfit is one clear line rather than an error partway
+    through Orbax's reads (which left their pending reads behind)."""
+    have = ocp.tree.to_flat_dict(saved)
+    want = ocp.tree.to_flat_dict(ocp.tree.serialize_tree(target))
+    name = lambda key: ".".join(str(k) for k in key if k != "value")  # noqa: E731 - NNX's leaf
+    missing, extra = (sorted(a.keys() - b.keys(), key=str) for a, b in ((want, have), (have, want)))
+    if missing:
+        raise ValueError(f"{where} has no {name(missing[0])} (the model has {len(want)} arrays, "
+                         f"the checkpoint {len(have)})")
+    if extra:
+        raise ValueError(f"{where} holds {name(extra[0])}, which the model does not have")
+    for key in sorted(want, key=str):
+        if tuple(have[key].shape) != tuple(want[key].shape):
+            raise ValueError(f"{where}: {name(key)} is {tuple(have[key].shape)} in the "
+                             f"checkpoint, {tuple(want[key].shape)} in the model")
+
+
 def _file_digests(root: Path) -> dict[str, list]:
     return {p.relative_to(root).as_posix(): [p.stat().st_size, sha256_file(p)]
             for p in sorted(root.rglob("*")) if p.is_file() and p.name != CHECKSUMS}
@@ -222,11 +242,14 @@ class Checkpointer:
             got_model = {k: old[k] for k in model}
             got_train = {k: old[k] for k in train} if want_train else None
         else:
-            items = {"model": ocp.args.StandardRestore(jax.tree_util.tree_map(_shape_dtype, model)),
-                     "meta": ocp.args.JsonRestore()}
+            targets = {"model": jax.tree_util.tree_map(_shape_dtype, model)}
             if want_train:
-                items["train"] = ocp.args.StandardRestore(
-                    jax.tree_util.tree_map(_shape_dtype, train))
+                targets["train"] = jax.tree_util.tree_map(_shape_dtype, train)
+            for item, target in targets.items():
+                where = self.step_dir(step) / item
+                _check_fit(str(where), ocp.StandardCheckpointHandler().metadata(where).tree, target)
+            items = {k: ocp.args.StandardRestore(v) for k, v in targets.items()}
+            items["meta"] = ocp.args.JsonRestore()
             out = self._manager.restore(step, args=ocp.args.Composite(**items))
             got_model, got_train = out["model"], out["train"] if want_train else None
         if not _all_finite((got_model, got_train)):

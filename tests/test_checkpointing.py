@@ -1,6 +1,7 @@
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+import pytest
 
 from mambaplace_jax.checkpointing import Checkpointer
 
@@ -62,3 +63,17 @@ def test_min_mode_for_errors(tmp_path):
     for step, err in [(1, 0.3), (2, 0.1), (3, 0.2)]:
         ck.save(step, {"x": jnp.zeros(2)}, {}, metrics={"err": err})
     assert ck.steps() == [2, 3] and ck.best_step() == 2
+
+
+def test_a_misfit_is_named_before_anything_is_read(tmp_path):
+    """A target that lacks, adds or reshapes an array: one ValueError naming it (and the shapes)."""
+    ck = Checkpointer(str(tmp_path / "ck"))
+    ck.save(1, {"params": {"w": jnp.zeros((3, 4)), "b": jnp.zeros(4)}}, {})
+    where = str(tmp_path / "ck" / "1" / "model")
+    cases = [({"w": jnp.zeros((3, 5)), "b": jnp.zeros(4)}, "params.w is (3, 4) in the checkpoint, (3, 5) in the model"),
+             ({"w": jnp.zeros((3, 4)), "b": jnp.zeros(4), "c": jnp.zeros(1)}, "has no params.c"),
+             ({"w": jnp.zeros((3, 4))}, "holds params.b, which the model does not have")]
+    for params, says in cases:
+        with pytest.raises(ValueError) as e:
+            ck.restore(1, {"params": params})
+        assert str(e.value).startswith(where) and says in str(e.value), str(e.value)

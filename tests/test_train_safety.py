@@ -2,6 +2,7 @@
 newest good step, no non-finite state on disk, one writer per work dir."""
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -141,4 +142,6 @@ def test_resume_with_another_size_is_one_line_and_keeps_config_json(trained, tmp
     with pytest.raises(UserError, match="does not fit the coarse model of this config") as e:
         loop.train_and_evaluate(c, str(w), "coarse", resume=True, log=lambda *_: None)
     assert "\n" not in str(e.value)
+    assert re.search(r"model: params\.\S+ is \(\d+(, \d+)*\) in the checkpoint, \(\d+(, \d+)*\) in the model",
+                     str(e.value)), str(e.value)
     assert (w / "config.json").read_text() == before
