@@ -65,7 +65,7 @@ def test_min_mode_for_errors(tmp_path):
     assert ck.steps() == [2, 3] and ck.best_step() == 2
 
 
-def test_a_misfit_is_named_before_anything_is_read(tmp_path):
+def test_a_misfit_names_the_array_and_its_shapes(tmp_path):
     """A target that lacks, adds or reshapes an array: one ValueError naming it (and the shapes)."""
     ck = Checkpointer(str(tmp_path / "ck"))
     ck.save(1, {"params": {"w": jnp.zeros((3, 4)), "b": jnp.zeros(4)}}, {})

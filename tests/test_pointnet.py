@@ -357,8 +357,8 @@ def test_parameter_gradients_match_torch_fp64(train, monkeypatch):
         mods = _torch_modules(model, torch)
         _set_train(mods, train)
         xyz, rgb, mask, starts = _two_cells(np.float64, random_start=True)
-        sizes = dict(features0=1024, features1=512, features2=256, class_logits=22, color_logits=8)
-        w = {k: rng.normal(size=n) for k, n in sizes.items()}
+        want = _torch_cells(mods, xyz, rgb, mask, starts, torch)
+        w = {k: rng.normal(size=v.shape[-1]) for k, v in want[0][1].items()}  # one per output
         graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
         @jax.jit
@@ -371,9 +371,7 @@ def test_parameter_gradients_match_torch_fp64(train, monkeypatch):
             return jax.grad(loss)(params)
 
         got = nnx.merge(graphdef, grads(params, *map(jnp.asarray, (xyz, rgb, mask, starts))), rest)
-    loss = sum((out[k] * torch.tensor(w[k])).sum()
-               for _, out in _torch_cells(mods, xyz, rgb, mask, starts, torch) for k in w)
-    loss.backward()
+    sum((out[k] * torch.tensor(w[k])).sum() for _, out in want for k in w).backward()
 
     def check(linear, bn, want_linear, want_bn, where):
         pairs = [(linear.kernel, want_linear.weight.grad.T, "kernel"), (linear.bias, want_linear.bias.grad, "bias")]
