@@ -263,12 +263,14 @@ def _normalize(bn, h: jax.Array, mean: jax.Array, var: jax.Array) -> jax.Array:
 
 def _object_moments(h: jax.Array, valid: jax.Array):
     """Count, mean and sum of squared deviations of each object's valid rows: (B, S, K, H) ->
-    (B,), (B, H), (B, H)."""
-    w = valid[..., None].astype(h.dtype)
-    n = w.sum((1, 2))
-    mean = (w * h).sum((1, 2)) / jnp.maximum(n, 1.0)
-    m2 = (w * jnp.square(h - mean[:, None, None])).sum((1, 2))
-    return n[:, 0], mean, m2
+    (B,), (B, H), (B, H). Selects on the bool mask, not products with a float copy of it: XLA:CPU
+    built that copy at full (B, S, K, H) size and read it in every reduction (train forward
+    over 16 cells ~20 % faster without it, BENCHMARKS.md)."""
+    w = valid[..., None]
+    n = valid.sum((1, 2)).astype(h.dtype)
+    mean = jnp.where(w, h, 0).sum((1, 2)) / jnp.maximum(n, 1.0)[:, None]
+    m2 = jnp.where(w, jnp.square(h - mean[:, None, None]), 0).sum((1, 2))
+    return n, mean, m2
 
 
 def _cell_statistics(bn, moments, layout: ObjectLayout):
