@@ -18,6 +18,7 @@ the same run (``train_step.matmul_peak``).
 Usage:
   python -m benchmarks.pointnet --json benchmarks/results/pointnet.json
   python -m benchmarks.pointnet --cells 8 --reps 1      # quick look
+  python -m benchmarks.pointnet --layouts compact --block-values 2097152,1048576,524288
 """
 
 from __future__ import annotations
@@ -59,7 +60,9 @@ def batch(cells: int, seed: int = 0):
     return xyz, rgb, mask
 
 
-def measure(cells: int, reps: int, cases, layouts=("compact", "padded")) -> list[dict]:
+def measure(cells: int, reps: int, cases, layouts=("compact", "padded"), block_values=(None,)) -> list[dict]:
+    """One row per (layout, case, block size); the block sizes of a case are compiled side by
+    side and timed alternately, round by round, so machine noise hits them alike."""
     import jax
     import jax.numpy as jnp
     from flax import nnx
@@ -86,28 +89,39 @@ def measure(cells: int, reps: int, cases, layouts=("compact", "padded")) -> list
     for layout in layouts:
         slots = jnp.asarray(pointnet.object_slots(mask)) if layout == "compact" else None
         for case in cases:
-            row = {"case": case, "layout": layout, "cells": cells, "objects": int(mask.sum()),
-                   "rows": int(slots.shape[0]) if slots is not None else mask.size,
-                   "gflop": flops_per_object() * int(mask.sum()) / 1e9 * (3 if case.endswith("bwd") else 1)}
-            try:
-                t0 = time.perf_counter()
-                step = jax.jit(fns[case]).lower(params, rest, *args, slots).compile()
-                row["compile_s"] = time.perf_counter() - t0
-                mem = step.memory_analysis()  # XLA's own buffers: what the case needs
-                row["xla_temp_mib"] = mem.temp_size_in_bytes / 2**20 if mem is not None else None
-                jax.block_until_ready(step(params, rest, *args, slots))
-                times = []
-                for _ in range(reps):
+            variants = []
+            for bv in block_values:
+                row = {"case": case, "layout": layout, "cells": cells, "objects": int(mask.sum()),
+                       "rows": int(slots.shape[0]) if slots is not None else mask.size,
+                       "block_values": bv or pointnet.BLOCK_VALUES, "times": [],
+                       "gflop": flops_per_object() * int(mask.sum()) / 1e9 * (3 if case.endswith("bwd") else 1)}
+                default, pointnet.BLOCK_VALUES = pointnet.BLOCK_VALUES, row["block_values"]
+                try:
+                    t0 = time.perf_counter()
+                    # a fresh function per variant: jit would reuse the first one's trace
+                    fresh = lambda *a, f=fns[case]: f(*a)
+                    step = jax.jit(fresh).lower(params, rest, *args, slots).compile()
+                    row["compile_s"] = time.perf_counter() - t0
+                    mem = step.memory_analysis()  # XLA's own buffers: what the case needs
+                    row["xla_temp_mib"] = mem.temp_size_in_bytes / 2**20 if mem is not None else None
+                    jax.block_until_ready(step(params, rest, *args, slots))
+                    variants.append((row, step))
+                except Exception as e:  # e.g. out of memory: the row says so
+                    row.update(seconds=None, gflop_per_s=None, error=str(e).splitlines()[0][:200])
+                finally:
+                    pointnet.BLOCK_VALUES = default
+                rows.append(row)
+            for _ in range(reps):
+                for row, step in variants:
                     t0 = time.perf_counter()
                     jax.block_until_ready(step(params, rest, *args, slots))
-                    times.append(time.perf_counter() - t0)
-                row.update(seconds=statistics.median(times), times=times)
+                    row["times"].append(time.perf_counter() - t0)
+            for row, _ in variants:
+                row["seconds"] = statistics.median(row["times"])
                 row["gflop_per_s"] = row["gflop"] / row["seconds"]
-            except Exception as e:  # e.g. out of memory: the row says so
-                row.update(seconds=None, gflop_per_s=None, error=str(e).splitlines()[0][:200])
-            row["loadavg"] = loadavg()
-            rows.append(row)
-            print(json.dumps(rows[-1]), flush=True)
+            for row in rows[len(rows) - len(block_values):]:
+                row["loadavg"] = loadavg()
+                print(json.dumps(row), flush=True)
     return rows
 
 
@@ -117,21 +131,25 @@ def main(argv=None) -> int:
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--cases", default="eval_fwd,train_fwd,train_fwd_bwd")
     p.add_argument("--layouts", default="compact,padded")
+    p.add_argument("--block-values", default=None,
+                   help="comma-separated pointnet.BLOCK_VALUES to compare, timed alternately "
+                        "(default: the module's)")
     p.add_argument("--json", default=None, help="write {info, rows} here")
     a = p.parse_args(argv)
     info = {"versions": versions(), "loadavg_before": loadavg(),
             "flops_per_object": flops_per_object()}
     peak = matmul_peak(4096)
     print(json.dumps({"matmul_peak": peak}), flush=True)
-    rows = measure(a.cells, a.reps, a.cases.split(","), a.layouts.split(","))
+    bvs = tuple(int(v) for v in a.block_values.split(",")) if a.block_values else (None,)
+    rows = measure(a.cells, a.reps, a.cases.split(","), a.layouts.split(","), bvs)
     for r in rows:
         r["pct_of_matmul_peak"] = (100.0 * r["gflop_per_s"] / peak["peak_gflop_per_s"]
                                    if r["gflop_per_s"] else None)
     info.update(matmul_peak=peak, loadavg_after=loadavg())
-    print("| case | layout | rows | s | GFLOP/s | % peak |\n|---|---|---|---|---|---|")
+    print("| case | layout | block values | rows | s | GFLOP/s | % peak |\n|---|---|---|---|---|---|---|")
     fmt = lambda v, spec: "-" if v is None else format(v, spec)
     for r in rows:
-        print(f"| {r['case']} | {r['layout']} | {r['rows']} | {fmt(r['seconds'], '.2f')} | "
+        print(f"| {r['case']} | {r['layout']} | {r['block_values']} | {r['rows']} | {fmt(r['seconds'], '.2f')} | "
               f"{fmt(r['gflop_per_s'], '.1f')} | {fmt(r['pct_of_matmul_peak'], '.1f')} |"
               + (f" {r['error']}" if r.get("error") else ""))
     if a.json:

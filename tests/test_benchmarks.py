@@ -90,3 +90,18 @@ def test_exp_step_times_every_exp_and_their_errors(tmp_path):
     assert [r["exp"] for r in rows] == list(exp_step.EXPS)
     assert all(r["step_loop_ms"] > 0 for r in rows)
     assert all(0 < r["max_rel_error"] < 2 * 2.0**-24 for r in rows if "max_rel_error" in r)
+
+
+def test_pointnet_block_sizes_are_compiled_as_their_own_programs():
+    """Each ``--block-values`` variant is traced afresh (jit would otherwise reuse the first
+    variant's trace, and every row would time the same program): one object per block needs
+    fewer XLA temporaries than all of them in one block."""
+    from benchmarks import pointnet as bench
+    from mambaplace_jax.nn import pointnet
+
+    default = pointnet.BLOCK_VALUES
+    rows = bench.measure(2, 1, ["eval_fwd"], ["compact"], block_values=(1, 2**30))
+    assert pointnet.BLOCK_VALUES == default  # restored
+    assert [r["block_values"] for r in rows] == [1, 2**30]
+    assert all(len(r["times"]) == 1 and r["seconds"] > 0 for r in rows)
+    assert rows[0]["xla_temp_mib"] < rows[1]["xla_temp_mib"]

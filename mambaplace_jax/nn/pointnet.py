@@ -304,7 +304,10 @@ def _cell_statistics(bn, moments, layout: ObjectLayout):
     return mc[layout.cell], var[layout.cell]
 
 
-BLOCK_VALUES = 2**21  # values of the widest per-edge tensor in one block (~8 MB fp32)
+# Values of the widest per-edge tensor in one block (~4 MB fp32: 2 objects in sa1-sa3, 32 in ga):
+# 2**20 measured 7 % faster than 2**21 for train fwd+bwd over 64 cells, no slower elsewhere
+# (benchmarks/results/pointnet_block/).
+BLOCK_VALUES = 2**20
 
 
 def _block_size(c: int, values_per_object: int) -> int:
