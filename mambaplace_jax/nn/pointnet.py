@@ -255,22 +255,74 @@ def object_layout(mask: jax.Array, slots: jax.Array | None = None) -> ObjectLayo
 
 def _normalize(bn, h: jax.Array, mean: jax.Array, var: jax.Array) -> jax.Array:
     """``BatchNorm1d``'s affine map with per-row statistics: h (B, ..., H), mean / var (B, H)."""
-    shape = mean.shape[:1] + (1,) * (h.ndim - 2) + mean.shape[-1:]
     dtype = jnp.result_type(h.dtype, bn.weight.get_value().dtype, jnp.float32)
-    inv = lax.rsqrt(var.reshape(shape).astype(dtype) + bn.eps)
-    return (h.astype(dtype) - mean.reshape(shape)) * inv * bn.weight.get_value() + bn.bias.get_value()
+    inv = lax.rsqrt(var.astype(dtype) + bn.eps)
+    cast = lambda a: a.astype(dtype)
+    return _affine_rows(cast(h), cast(mean), inv, cast(bn.weight.get_value()), cast(bn.bias.get_value()))
 
 
+def _per_row(a: jax.Array, like: jax.Array) -> jax.Array:
+    """(B, H) -> (B, 1, ..., 1, H), broadcastable against ``like`` (B, ..., H)."""
+    return a.reshape(a.shape[:1] + (1,) * (like.ndim - 2) + a.shape[-1:])
+
+
+@jax.custom_vjp
+def _affine_rows(h, mean, inv, weight, bias):
+    """``(h - mean) * inv * weight + bias``, mean / inv (B, H) per row of h (B, ..., H).
+
+    Its own backward: two per-row sums of the wide cotangent (S1 = sum dy, S2 = sum dy (h - mean))
+    give all four small gradients (d bias = sum_b S1, d weight = sum_b S2 inv, d mean, d inv),
+    where autodiff reduced the wide tensor four times, twice over all rows."""
+    return (h - _per_row(mean, h)) * _per_row(inv, h) * weight + bias
+
+
+def _affine_rows_fwd(h, mean, inv, weight, bias):
+    return _affine_rows(h, mean, inv, weight, bias), (h, mean, inv, weight)
+
+
+def _affine_rows_bwd(res, dy):
+    h, mean, inv, weight = res
+    axes = tuple(range(1, h.ndim - 1))
+    s1 = dy.sum(axes)
+    s2 = (dy * (h - _per_row(mean, h))).sum(axes)
+    dh = dy * _per_row(inv * weight, h)
+    return dh, -s1 * inv * weight, s2 * weight, (s2 * inv).sum(0), s1.sum(0)
+
+
+_affine_rows.defvjp(_affine_rows_fwd, _affine_rows_bwd)
+
+
+@jax.custom_vjp
 def _object_moments(h: jax.Array, valid: jax.Array):
     """Count, mean and sum of squared deviations of each object's valid rows: (B, S, K, H) ->
     (B,), (B, H), (B, H). Selects on the bool mask, not products with a float copy of it: XLA:CPU
     built that copy at full (B, S, K, H) size and read it in every reduction (train forward
-    over 16 cells ~20 % faster without it, BENCHMARKS.md)."""
+    over 16 cells ~15 % faster without it, BENCHMARKS.md).
+
+    Its own backward, with no reduction: d h = valid (d mean / n + 2 d m2 (h - mean)). Autodiff
+    also reduced the wide tensor for m2's gradient through the mean, sum_valid -2 (h - mean)
+    d m2, which is zero (the deviations from the mean sum to zero)."""
     w = valid[..., None]
     n = valid.sum((1, 2)).astype(h.dtype)
     mean = jnp.where(w, h, 0).sum((1, 2)) / jnp.maximum(n, 1.0)[:, None]
     m2 = jnp.where(w, jnp.square(h - mean[:, None, None]), 0).sum((1, 2))
     return n, mean, m2
+
+
+def _object_moments_fwd(h, valid):
+    n, mean, m2 = _object_moments(h, valid)
+    return (n, mean, m2), (h, valid, n, mean)
+
+
+def _object_moments_bwd(res, cotangents):
+    h, valid, n, mean = res
+    _, dmean, dm2 = cotangents
+    per_row = lambda a: a[:, None, None]
+    dh = per_row(dmean / jnp.maximum(n, 1.0)[:, None]) + 2 * per_row(dm2) * (h - per_row(mean))
+    return jnp.where(valid[..., None], dh, 0), None
+
+
+_object_moments.defvjp(_object_moments_fwd, _object_moments_bwd)
 
 
 def _cell_statistics(bn, moments, layout: ObjectLayout):
