@@ -83,6 +83,16 @@ def test_radius_rule_strict_and_first_k():
     assert idx.shape == (3, 2, 8) and np.asarray(valid)[..., :5].all() and not np.asarray(valid)[..., 5:].any()
 
 
+@pytest.mark.parametrize("n", [2**15 - 1, 2**15 + 8])
+def test_radius_counts_past_int16(n):
+    """The running count is int16 only where it cannot overflow: an object of more than 2^15
+    points, all inside the radius, still has its first 32 neighbours (a wrapped count would
+    make the last one negative and every slot invalid)."""
+    src = np.zeros((1, n, 3), np.float32)
+    idx, valid = pn.radius_neighbors(jnp.asarray(src), jnp.asarray(src[:, :2]), 0.1)
+    assert np.asarray(valid).all() and (np.asarray(idx) == np.arange(32)).all()
+
+
 def test_point_conv_self_loop_quirk():
     # One group of 2 objects with 4 points each, 2 sampled per object. Targets are numbered
     # 0..3 over the group, sources 0..7; target t gets source t as extra neighbour.

@@ -103,8 +103,11 @@ def radius_neighbors(
     n = pos_src.shape[1]
     r2 = jnp.asarray(float(r) * float(r), pos_src.dtype)
     inside = _sq_dist(pos_query[:, :, None, :], pos_src[:, None, :, :]) < r2  # (M, Q, N)
-    count = jnp.cumsum(inside.astype(jnp.int32), axis=-1)  # running count, non-decreasing
-    ks = jnp.arange(1, max_neighbors + 1, dtype=jnp.int32)
+    # Running count, non-decreasing; int16 where it cannot overflow: the cumsum and the search
+    # below 1.3-1.5x faster on CPU than in int32 (benchmarks/results/radius_count/).
+    dtype = jnp.int16 if n < 2**15 else jnp.int32
+    count = jnp.cumsum(inside.astype(dtype), axis=-1)
+    ks = jnp.arange(1, max_neighbors + 1, dtype=dtype)
     # The k-th inside point is the first position where the running count reaches k (a binary
     # search per row; several times faster than top_k / sorting on CPU).
     find = jax.vmap(lambda row: jnp.searchsorted(row, ks, side="left", method="scan"))
