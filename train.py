@@ -91,4 +91,7 @@ def _check_splits(data_dir: str) -> None:
 
 
 if __name__ == "__main__":
+    from mambaplace_jax.process import exec_with_huge_pages
+
+    exec_with_huge_pages()
     sys.exit(main())

@@ -11,6 +11,7 @@ import importlib
 import sys
 
 from mambaplace_jax.errors import ArgumentParser, run_main
+from mambaplace_jax.process import exec_with_huge_pages
 
 
 def _call(target: str):
@@ -91,5 +92,11 @@ def main(argv=None) -> int:
     return run_main(f"mambaplace {args.command}", lambda: args.run(args))
 
 
+def program() -> int:
+    """The ``mambaplace`` command: :func:`main` in a process set up for it (huge pages)."""
+    exec_with_huge_pages()
+    return main()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(program())

@@ -20,7 +20,7 @@ PACKAGE = REPO / "mambaplace_jax"
 # Lowest first. ``eval`` sits below ``train``: the trainer hands the evaluator its state, the
 # evaluator never reaches into training.
 RANKS = {
-    "errors": 0, "config_keys": 0, "files": 0,
+    "errors": 0, "config_keys": 0, "files": 0, "process": 0,
     "parallel": 1, "nn": 1, "data": 1,
     "models": 2, "text": 2,
     "checkpointing": 3, "config": 3,
