@@ -60,25 +60,36 @@ def batch(cells: int, seed: int = 0):
     return xyz, rgb, mask
 
 
-def measure(cells: int, reps: int, cases, layouts=("compact", "padded"), block_values=(None,)) -> list[dict]:
-    """One row per (layout, case, block size); the block sizes of a case are compiled side by
-    side and timed alternately, round by round, so machine noise hits them alike."""
-    import jax
+def setup(cells: int):
+    """The benchmarked model and batch: ``params, rest, args, features`` with args = (xyz, rgb,
+    mask) on device and ``features(params, rest, *args, slots, train)`` = sum(features2)."""
     import jax.numpy as jnp
     from flax import nnx
 
     from mambaplace_jax.nn import pointnet
 
-    xyz, rgb, mask = batch(cells)
     model = pointnet.PointNet2(rngs=nnx.Rngs(0))
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-    args = [jnp.asarray(a) for a in (xyz, rgb, mask)]
+    args = tuple(jnp.asarray(a) for a in batch(cells))
 
     def features(params, rest, xyz, rgb, mask, slots, train):
         m = nnx.merge(graphdef, params, rest, copy=True)
         kw = {} if slots is None else {"slots": slots}  # (a tree from before slots runs padded)
         return m(xyz, rgb, object_mask=mask, train=train, **kw)["features2"].sum()
 
+    return params, rest, args, features
+
+
+def measure(cells: int, reps: int, cases, layouts=("compact", "padded"), block_values=(None,)) -> list[dict]:
+    """One row per (layout, case, block size); the block sizes of a case are compiled side by
+    side and timed alternately, round by round, so machine noise hits them alike."""
+    import jax
+    import jax.numpy as jnp
+
+    from mambaplace_jax.nn import pointnet
+
+    params, rest, args, features = setup(cells)
+    mask = np.asarray(args[2])  # object_slots runs on the host
     fns = {
         "eval_fwd": lambda p, r, *a: features(p, r, *a, False),
         "train_fwd": lambda p, r, *a: features(p, r, *a, True),
@@ -89,12 +100,13 @@ def measure(cells: int, reps: int, cases, layouts=("compact", "padded"), block_v
     for layout in layouts:
         slots = jnp.asarray(pointnet.object_slots(mask)) if layout == "compact" else None
         for case in cases:
-            variants = []
+            case_rows, variants = [], []
             for bv in block_values:
                 row = {"case": case, "layout": layout, "cells": cells, "objects": int(mask.sum()),
                        "rows": int(slots.shape[0]) if slots is not None else mask.size,
                        "block_values": bv or pointnet.BLOCK_VALUES, "times": [],
                        "gflop": flops_per_object() * int(mask.sum()) / 1e9 * (3 if case.endswith("bwd") else 1)}
+                case_rows.append(row)
                 default, pointnet.BLOCK_VALUES = pointnet.BLOCK_VALUES, row["block_values"]
                 try:
                     t0 = time.perf_counter()
@@ -110,7 +122,6 @@ def measure(cells: int, reps: int, cases, layouts=("compact", "padded"), block_v
                     row.update(seconds=None, gflop_per_s=None, error=str(e).splitlines()[0][:200])
                 finally:
                     pointnet.BLOCK_VALUES = default
-                rows.append(row)
             for _ in range(reps):
                 for row, step in variants:
                     t0 = time.perf_counter()
@@ -119,9 +130,10 @@ def measure(cells: int, reps: int, cases, layouts=("compact", "padded"), block_v
             for row, _ in variants:
                 row["seconds"] = statistics.median(row["times"])
                 row["gflop_per_s"] = row["gflop"] / row["seconds"]
-            for row in rows[len(rows) - len(block_values):]:
+            for row in case_rows:
                 row["loadavg"] = loadavg()
                 print(json.dumps(row), flush=True)
+            rows += case_rows
     return rows
 
 

@@ -14,23 +14,27 @@ SHOW = ("import json, os, sys; from mambaplace_jax.process import exec_with_huge
         "sys.flags.dont_write_bytecode]))")
 
 
-def run(*args, **env):
+def run(cmd, **env):
+    """stdout of ``cmd`` (exit 0) in an environment without the tunable or the opt-out, plus ``env``."""
     base = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "MAMBAPLACE_HUGE_PAGES")}
-    p = subprocess.run([sys.executable, *args], cwd=ROOT, env={**base, **env}, capture_output=True,
-                       text=True, timeout=120)
-    assert p.returncode == 0, p.stderr
+    p = subprocess.run(cmd, cwd=ROOT, env={**base, **env}, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, (cmd, p.stderr)
     return p.stdout
+
+
+def show(*args, **env):
+    return json.loads(run([sys.executable, *args], **env))
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc tunable: Linux only")
 def test_reexec_sets_the_tunable_and_keeps_flags_and_arguments():
-    tunables, argv, no_bytecode = json.loads(run("-B", "-c", SHOW, "a", "--b=c"))
+    tunables, argv, no_bytecode = show("-B", "-c", SHOW, "a", "--b=c")
     assert tunables == "glibc.malloc.hugetlb=1" and argv == ["a", "--b=c"] and no_bytecode
     # other tunables are kept; one already set, or the opt-out, means no re-run
-    assert json.loads(run("-c", SHOW, GLIBC_TUNABLES="glibc.malloc.arena_max=2"))[0] == \
+    assert show("-c", SHOW, GLIBC_TUNABLES="glibc.malloc.arena_max=2")[0] == \
         "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
-    assert json.loads(run("-c", SHOW, GLIBC_TUNABLES="glibc.malloc.hugetlb=0"))[0] == "glibc.malloc.hugetlb=0"
-    assert json.loads(run("-c", SHOW, MAMBAPLACE_HUGE_PAGES="0"))[0] is None
+    assert show("-c", SHOW, GLIBC_TUNABLES="glibc.malloc.hugetlb=0")[0] == "glibc.malloc.hugetlb=0"
+    assert show("-c", SHOW, MAMBAPLACE_HUGE_PAGES="0")[0] is None
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc tunable: Linux only")
@@ -45,8 +49,5 @@ def test_entry_points_rerun_under_the_tunable(tmp_path):
     cmds += [[str(script), "--help"]] if script.exists() else []
     for cmd in cmds:
         log.write_text("")
-        env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
-        p = subprocess.run(cmd, cwd=ROOT, env={**env, "PYTHONPATH": str(tmp_path)}, capture_output=True,
-                           text=True, timeout=120)
-        assert p.returncode == 0 and "usage:" in p.stdout, (cmd, p.stderr)
+        assert "usage:" in run(cmd, PYTHONPATH=str(tmp_path))
         assert log.read_text().split() == ["None", "glibc.malloc.hugetlb=1"], cmd

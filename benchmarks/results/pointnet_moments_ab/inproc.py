@@ -6,24 +6,17 @@ is traced by a fresh function: jax.jit of the same function would reuse the firs
 """
 import statistics, sys, time
 
-import jax, jax.numpy as jnp
-from flax import nnx
+import jax, jax.numpy as jnp, numpy as np
 
 import variants
-from benchmarks.pointnet import batch
+from benchmarks.pointnet import setup
 from benchmarks.train_step import loadavg
 from mambaplace_jax.nn import pointnet
 
 cells, rounds, names = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3:]
-xyz, rgb, mask = batch(cells)
-model = pointnet.PointNet2(rngs=nnx.Rngs(0))
-graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-args = [jnp.asarray(a) for a in (xyz, rgb, mask)] + [jnp.asarray(pointnet.object_slots(mask))]
-
-
-def features(params, rest, xyz, rgb, mask, slots):
-    m = nnx.merge(graphdef, params, rest, copy=True)
-    return m(xyz, rgb, object_mask=mask, train=True, slots=slots)["features2"].sum()
+params, rest, args, train_features = setup(cells)
+args += (jnp.asarray(pointnet.object_slots(np.asarray(args[2]))),)
+features = lambda *a: train_features(*a, True)
 
 
 cases = {"train_fwd": features, "train_fwd_bwd": jax.value_and_grad(features)}
