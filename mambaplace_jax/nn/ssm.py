@@ -230,17 +230,23 @@ def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
     Returns ``(carry for the previous chunk, (dx, ddt, dA, dB, dC))``.
     """
 
-    def recompute(h, xs):
-        x, dt, B, C, dy = xs
-        h_new = _decay(var, dt, A) * h + var.drive(x, dt, B)
-        (dC,) = jax.vjp(lambda C: var.readout(h_new, C), C)[1](dy)
-        return h_new, (h, dC)
+    def recompute(carry, xs):
+        h, hs = carry
+        k, x, dt, B, C, dy = xs
+        h = _decay(var, dt, A) * h + var.drive(x, dt, B)
+        (dC,) = jax.vjp(lambda C: var.readout(h, C), C)[1](dy)
+        # h_t into slot k + 1 of a buffer led by h0, rather than h_{t-1} stacked by scan: storing
+        # the carry it is about to replace made XLA copy the state every step
+        return (h, jax.lax.dynamic_update_index_in_dim(hs, h, k + 1, 0)), dC
 
-    _, (h_prev, dC) = jax.lax.scan(recompute, h0, (x, dt, B, C, dy))
+    steps = jnp.arange(x.shape[0])
+    hs = jnp.zeros((x.shape[0] + 1,) + h0.shape, h0.dtype).at[0].set(h0)
+    (_, hs), dC = jax.lax.scan(recompute, (h0, hs), (steps, x, dt, B, C, dy))
 
     def step(carry, xs):
         c, dA = carry
-        x, dt, B, C, dy, h_prev = xs
+        k, x, dt, B, C, dy = xs
+        h_prev = jax.lax.dynamic_index_in_dim(hs, k, 0, keepdims=False)
         # exp again rather than a stored a_t: on CPU reading a (K, Bt, *state) tensor back cost
         # more than the exp
         a = _decay(var, dt, A)
@@ -250,7 +256,7 @@ def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
         dx, ddt, dA_t, dB = var.grads(x, dt, A, B, g, c * h_prev)
         return (c, dA + dA_t), (dx, ddt, dB)
 
-    xs = (x, dt, B, C, dy, h_prev)
+    xs = (steps, x, dt, B, C, dy)
     dA_t = jax.eval_shape(lambda *a: var.grads(*a)[2], x[0], dt[0], A, B[0], h0, h0)
     init = (c, jnp.zeros(dA_t.shape, A.dtype))
     (c, dA), (dx, ddt, dB) = jax.lax.scan(step, init, xs, reverse=True)
