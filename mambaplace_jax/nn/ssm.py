@@ -248,7 +248,7 @@ def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
         k, x, dt, B, C, dy = xs
         h_prev = jax.lax.dynamic_index_in_dim(hs, k, 0, keepdims=False)
         # exp again rather than a stored a_t: on CPU reading a (K, Bt, *state) tensor back cost
-        # more than the exp
+        # more than the exp (a second buffer beside hs: fwd+bwd 1.2-2x slower, BENCHMARKS.md)
         a = _decay(var, dt, A)
         g = c + var.pull(dy, C)
         c = a * g
