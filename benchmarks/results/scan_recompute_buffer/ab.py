@@ -1,9 +1,10 @@
 """The selective scan's fwd+bwd under several ssm.py files, compiled in ONE process and timed
 alternately round by round (cross-process runs on these VMs are bimodal), median of the rounds;
 each round times max(3, 2000 / L) calls. The first file is the reference for the ratios and the
-gradients' largest difference.
+gradients' largest difference. ``--with-forward`` times each file's forward too and prints its
+fwd+bwd / fwd ratio (the speed issue's target).
 
-  PYTHONPATH=. python benchmarks/results/scan_recompute_buffer/ab.py LENGTHS ROUNDS BATCH MODE D_INNER D_STATE SSM_PY...
+  PYTHONPATH=. python benchmarks/results/scan_recompute_buffer/ab.py [--with-forward] LENGTHS ROUNDS BATCH MODE D_INNER D_STATE SSM_PY...
   e.g. ... ab.py 16,256,1024 9 8 sequential 256 16 /tmp/ssm_head.py mambaplace_jax/nn/ssm.py
 """
 import statistics, sys, time
@@ -13,28 +14,39 @@ import jax, jax.numpy as jnp
 from benchmarks.scan_vs_attention import _build
 from benchmarks.train_step import loadavg
 
-lengths = [int(v) for v in sys.argv[1].split(",")]
-rounds, batch, mode, d_inner, d_state = int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], int(sys.argv[5]), int(sys.argv[6])
-files = sys.argv[7:]
+with_forward = "--with-forward" in sys.argv
+argv = [a for a in sys.argv[1:] if a != "--with-forward"]
+lengths = [int(v) for v in argv[0].split(",")]
+rounds, batch, mode, d_inner, d_state = int(argv[1]), int(argv[2]), argv[3], int(argv[4]), int(argv[5])
+files = argv[6:]
+passes = ("fwd", "fwd+bwd") if with_forward else ("fwd+bwd",)
 print("load", loadavg(), flush=True)
 for L in lengths:
-    grads = {}
+    fns = {}
     for path in files:
         f, args = _build(mode + "_before", L, batch, d_inner, d_state, 8, path)  # *_before: loads `path`
         g = jax.grad(lambda *v, f=f: jnp.sum(f(*v)), argnums=tuple(range(len(args))))
-        grads[path] = jax.jit(g).lower(*args).compile()
-    ref = jax.tree.leaves(grads[files[0]](*args))
-    diffs = [max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(ref, jax.tree.leaves(g(*args)))) for g in grads.values()]
-    times = {k: [] for k in grads}
+        fns[path] = {p: jax.jit(f if p == "fwd" else g).lower(*args).compile() for p in passes}
+    ref = jax.tree.leaves(fns[files[0]]["fwd+bwd"](*args))
+    diffs = [max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(ref, jax.tree.leaves(fn["fwd+bwd"](*args))))
+             for fn in fns.values()]
+    times = {(k, p): [] for k in fns for p in passes}
     reps = max(3, 2000 // L)
     for _ in range(rounds):
-        for k, g in grads.items():
-            jax.block_until_ready(g(*args))
-            t0 = time.perf_counter()
-            for _ in range(reps):
-                jax.block_until_ready(g(*args))
-            times[k].append((time.perf_counter() - t0) / reps * 1e3)
-    med = {k: statistics.median(v) for k, v in times.items()}
-    print(f"{mode} L={L} B={batch} D={d_inner} N={d_state}, fwd+bwd ms median (ratio to the first; max |grad diff|):  "
-          + "  ".join(f"{k} {m:.3f} ({m / med[files[0]]:.3f}; {e:.0e})" for (k, m), e in zip(med.items(), diffs)), flush=True)
+        for k, fn in fns.items():
+            for p in passes:
+                jax.block_until_ready(fn[p](*args))
+                t0 = time.perf_counter()
+                for _ in range(reps):
+                    jax.block_until_ready(fn[p](*args))
+                times[k, p].append((time.perf_counter() - t0) / reps * 1e3)
+    med = {kp: statistics.median(v) for kp, v in times.items()}
+    first = med[files[0], "fwd+bwd"]
+    cells = []
+    for k, e in zip(fns, diffs):
+        fb = med[k, "fwd+bwd"]
+        fwd = f"fwd {med[k, 'fwd']:.3f}, fwd+bwd / fwd {fb / med[k, 'fwd']:.2f}x; " if with_forward else ""
+        cells.append(f"{k} {fb:.3f} ({fb / first:.3f}; {fwd}{e:.0e})")
+    print(f"{mode} L={L} B={batch} D={d_inner} N={d_state}, fwd+bwd ms median (ratio to the first; "
+          f"{'fwd ms, ratio; ' if with_forward else ''}max |grad diff|):  " + "  ".join(cells), flush=True)
 print("load", loadavg())
