@@ -9,7 +9,7 @@ sys.path.insert(0, '.')
 from benchmarks.train_step import _setup
 from mambaplace_jax.models import split_model
 from mambaplace_jax.train import loop, steps
-from mambaplace_jax.nn import ssm, mamba
+from mambaplace_jax.nn import mamba
 family, stage = sys.argv[1], sys.argv[2]
 config, tc, cfg, batch, tmod, model = _setup(family, stage, 'small', None)
 graphdef, params, rest = split_model(model)
