@@ -200,6 +200,62 @@ def test_custom_vjp_matches_autodiff_across_chunks(variant, reverse, masked, dty
                 )
 
 
+@pytest.mark.parametrize("reverse", [False, True])
+@pytest.mark.parametrize("variant", ["s6", "ssd"])
+def test_lengths_end_rows_and_match_autodiff(variant, reverse, monkeypatch):
+    """``lengths`` against jax.grad of the plain recurrence with those steps masked and their
+    outputs D x_t, fp64: 5 rows of lengths 10, 0, 4, 7, 1 (sorted into blocks of 2, one padded
+    row) and holes in the mask too, L = 10 in chunks of 3 (chunks wholly and partly past a
+    block's longest row), both modes."""
+    rng = np.random.default_rng(8)
+    if variant == "s6":
+        args, scan, ref = _s6_inputs(rng, np.float64, 5, length=10), ssm.selective_scan, _s6_jnp
+    else:
+        args, scan, ref = _ssd_inputs(rng, np.float64, 5, length=10), ssm.selective_scan_ssd, _ssd_jnp
+    lengths = jnp.asarray([10, 0, 4, 7, 1])
+    live = np.arange(10) < np.asarray(lengths)[:, None]
+    holes = rng.random(live.shape) > 0.3
+    weight = rng.normal(size=args[0].shape)
+    monkeypatch.setattr(ssm, "_CHUNK", 3)
+    monkeypatch.setattr(ssm, "_rows_per_block", lambda _: 2)
+    with jax.enable_x64(True):
+        for mask in (None, jnp.asarray(holes)):
+            def want_fn(*a, mask=mask):
+                y = ref(*a, reverse=reverse, mask=live if mask is None else live & mask)
+                skip = a[-1] * a[0] if variant == "s6" else a[-1][:, None] * a[0]
+                return jnp.where(live.reshape(live.shape + (1,) * (y.ndim - 2)), y, skip)
+            want = _grads(want_fn, args, weight)
+            for mode in MODES:
+                got = _grads(lambda *a: scan(*a, mode=mode, reverse=reverse, mask=mask, lengths=lengths), args, weight)
+                for name, g, w in zip("x delta A B C D".split(), got, want, strict=True):
+                    np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-10, err_msg=f"{mode} d{name}")
+                y = jax.jit(lambda *a: scan(*a, mode=mode, reverse=reverse, mask=mask, lengths=lengths))(*args)
+                np.testing.assert_allclose(y, want_fn(*args), rtol=1e-10, atol=1e-10, err_msg=mode)
+
+
+@pytest.mark.parametrize("variant", ["s6", "ssd"])
+def test_sequential_mode_does_not_run_steps_past_the_lengths(variant, monkeypatch):
+    """Inputs past every row's length are NaN: had those steps run (even as no-ops, dt = 0), the
+    state would be NaN (0 * NaN). Forward and backward, several chunks and batch blocks."""
+    rng = np.random.default_rng(9)
+    args = _s6_inputs(rng, np.float32, 4, length=10) if variant == "s6" else _ssd_inputs(rng, np.float32, 4, length=10)
+    scan = ssm.selective_scan if variant == "s6" else ssm.selective_scan_ssd
+    lengths = jnp.asarray([6, 5, 6, 4])  # blocks of 2 after sorting: (4, 5) and (6, 6)
+    poisoned = [v.copy() for v in args]
+    for v in (poisoned[0], poisoned[1], poisoned[3], poisoned[4]):  # x, delta, B, C
+        v[:, 6:] = np.nan
+    monkeypatch.setattr(ssm, "_CHUNK", 3)
+    monkeypatch.setattr(ssm, "_rows_per_block", lambda _: 2)
+    live = np.arange(10) < np.asarray(lengths)[:, None]
+    fn = lambda *a: scan(*a, mode="sequential", lengths=lengths)  # noqa: E731
+    y = jax.jit(fn)(*poisoned)
+    np.testing.assert_allclose(y[live], jax.jit(fn)(*args)[live], rtol=1e-6, atol=1e-6)
+    weight = jnp.asarray(live.reshape(live.shape + (1,) * (args[0].ndim - 2)), np.float32)
+    grads = _grads(lambda *a: jnp.where(weight > 0, fn(*a), 0.0), poisoned, weight)
+    # dD, outside the scan, sums 0 * x over the NaN steps too; dA sums over every step the scan ran
+    assert all(np.isfinite(g[live] if g.ndim > 2 else g).all() for g in grads[:5])
+
+
 def _eqns(jaxpr):
     """Every equation of ``jaxpr``, those of loop bodies and custom rules included."""
     for eqn in jaxpr.eqns:

@@ -107,6 +107,14 @@ def _masked(v: Array, mask: Array | None) -> Array:
     return v if mask is None else jnp.where(mask[..., None], v, jnp.zeros((), v.dtype))
 
 
+def _lengths(mask: Array | None) -> Array | None:
+    """Each row's steps up to its last real one: the scan need not run past them, since the
+    mixer zeroes the outputs there (its later ops are per position)."""
+    if mask is None:
+        return None
+    return jnp.max(jnp.where(mask, jnp.arange(1, mask.shape[1] + 1), 0), axis=1)
+
+
 # ----------------------------------------------------------------------------- Mamba-1
 
 
@@ -185,8 +193,9 @@ class Mamba(nnx.Module):
           x: (B, L, d_model).
           mask: optional (B, L) bool, True = real token. Padded inputs are zeroed before the
             projection and after the conv (as HF does), their scan steps leave the state
-            unchanged and their outputs are 0. With right padding, the real positions equal the
-            unpadded run. ``None`` is the released MambaPlace behaviour (no masking).
+            unchanged and their outputs are 0; the scan stops at each row's last real token
+            (``selective_scan``'s ``lengths``). With right padding, the real positions equal
+            the unpadded run. ``None`` is the released MambaPlace behaviour (no masking).
           train, rng: accepted for the project's call convention; the mixer has no dropout.
 
         Returns:
@@ -197,7 +206,8 @@ class Mamba(nnx.Module):
         xi, z = jnp.split(self.in_proj(x), 2, axis=-1)
         xi = _masked(jax.nn.silu(_causal_conv(self.conv1d, xi)), mask)
         delta, A, B, C = self._ssm_inputs(xi)
-        y = selective_scan(xi, delta, A, B, C, self.D[...], mode=self.scan_mode, mask=mask)
+        y = selective_scan(xi, delta, A, B, C, self.D[...], mode=self.scan_mode, mask=mask,
+                           lengths=_lengths(mask))
         return _masked(self.out_proj(y * jax.nn.silu(z)), mask)
 
     def init_cache(self, batch: int, dtype=jnp.float32) -> tuple[Array, Array]:
@@ -344,7 +354,8 @@ class Mamba2(nnx.Module):
         xbc = _masked(jax.nn.silu(_causal_conv(self.conv1d, xbc)), mask)
         xs, B, C = self._split_xbc(xbc)
         A = -jnp.exp(self.A_log[...])
-        y = selective_scan_ssd(xs, self._dt(dt), A, B, C, self.D[...], mode=self.scan_mode, mask=mask)
+        y = selective_scan_ssd(xs, self._dt(dt), A, B, C, self.D[...], mode=self.scan_mode,
+                               mask=mask, lengths=_lengths(mask))
         y = self.norm(y.reshape(*y.shape[:-2], self.d_inner), z)
         return _masked(self.out_proj(y), mask)
 

@@ -37,6 +37,8 @@ whole D-vectors rather than 16-wide horizontal sums, which made both passes ~1.5
 The scan runs in float32 at least (float64 when an input is float64) whatever the input dtype; the
 output has ``x``'s dtype. Masked steps leave the state unchanged: ``delta`` is set to 0 there
 before ``exp`` (decay 1, input 0), so no ``inf * 0`` can appear in the forward or the gradients.
+``lengths`` ends each row early: the sequential mode then runs each batch block only to its
+longest row (a counted loop instead of a fixed-length scan), so right padding costs no steps.
 ``reverse`` flips the time axis around the same left-to-right core.
 """
 
@@ -221,11 +223,38 @@ def _carry_in(var: _Variant, A: Array, dt_sum: Array, local: Array, *, reverse: 
 # Layout (nc, K, Bt, ...): chunks, steps in a chunk, batch (both modes).
 
 
-def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
+def _loop(fn, init, xs, n=None, reverse=False):
+    """``lax.scan(fn, init, xs, reverse=reverse)``, or with a traced step count ``n`` only its
+    first ``n`` steps (visited last to first when ``reverse``): a loop of ``n`` trips, whose
+    outputs for the steps it does not run are zeros."""
+    if n is None:
+        return jax.lax.scan(fn, init, xs, reverse=reverse)
+    length = jax.tree.leaves(xs)[0].shape[0]
+    at = lambda k: jax.tree.map(lambda v: jax.lax.dynamic_index_in_dim(v, k, 0, False), xs)  # noqa: E731
+    ys = jax.tree.map(lambda s: jnp.zeros((length, *s.shape), s.dtype), jax.eval_shape(fn, init, at(0))[1])
+
+    def body(i, state):
+        carry, ys = state
+        k = n - 1 - i if reverse else i
+        carry, y = fn(carry, at(k))
+        return carry, jax.tree.map(lambda b, v: jax.lax.dynamic_update_index_in_dim(b, v, k, 0), ys, y)
+
+    return jax.lax.fori_loop(0, n, body, (init, ys))
+
+
+def _active(n, chunk, k):
+    """Steps of chunk ``chunk`` (of ``k``) before step ``n``, or None (all) without ``n``."""
+    return None if n is None else jnp.clip(n - chunk * k, 0, k)
+
+
+def _chunk_grads(var, x, dt, A, B, C, h0, c, dy, n=None):
     """Backward of one chunk (K, Bt, ...) given its start state ``h0`` and the carry ``c`` (the
     gradient entering its last state from later chunks): recompute its states (and dC, which
     needs only h_t and dy_t), then run the reverse recurrence with the other input gradients
     fused into its step.
+
+    Only its first ``n`` steps when ``n`` is given (the rest are beyond every row's length):
+    their gradients are zero.
 
     Returns ``(carry for the previous chunk, (dx, ddt, dA, dB, dC))``.
     """
@@ -241,7 +270,7 @@ def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
 
     steps = jnp.arange(x.shape[0])
     hs = jnp.zeros((x.shape[0] + 1,) + h0.shape, h0.dtype).at[0].set(h0)
-    (_, hs), dC = jax.lax.scan(recompute, (h0, hs), (steps, x, dt, B, C, dy))
+    (_, hs), dC = _loop(recompute, (h0, hs), (steps, x, dt, B, C, dy), n)
 
     def step(carry, xs):
         c, dA = carry
@@ -259,11 +288,11 @@ def _chunk_grads(var, x, dt, A, B, C, h0, c, dy):
     xs = (steps, x, dt, B, C, dy)
     dA_t = jax.eval_shape(lambda *a: var.grads(*a)[2], x[0], dt[0], A, B[0], h0, h0)
     init = (c, jnp.zeros(dA_t.shape, A.dtype))
-    (c, dA), (dx, ddt, dB) = jax.lax.scan(step, init, xs, reverse=True)
+    (c, dA), (dx, ddt, dB) = _loop(step, init, xs, n, reverse=True)
     return c, (dx, ddt, jnp.sum(dA, tuple(range(dA.ndim - A.ndim))), dB, dC)
 
 
-def _seq_fwd(var, x, dt, A, B, C):
+def _seq_fwd(var, x, dt, A, B, C, n=None):
     # One step computes a_t, b_t, h_t and y_t: on CPU that is several times faster than
     # vectorising the discretization over a chunk, whose (K, Bt, D, N) tensors leave the cache.
     def step(h, xs):
@@ -272,22 +301,26 @@ def _seq_fwd(var, x, dt, A, B, C):
         return h, var.readout(h, C)
 
     def chunk(h0, xs):
-        h, y = jax.lax.scan(step, h0, xs)
+        h, y = _loop(step, h0, xs[1:], _active(n, xs[0], x.shape[1]))
         return h, (y, h0)
 
     h0 = jnp.zeros(_state_shape(var, x[0, 0], dt[0, 0], B[0, 0]), x.dtype)
-    _, (y, h0s) = jax.lax.scan(chunk, h0, (x, dt, B, C))
+    _, (y, h0s) = jax.lax.scan(chunk, h0, (jnp.arange(x.shape[0]), x, dt, B, C))
     return y, h0s
 
 
-def _seq_bwd(var, x, dt, A, B, C, h0s, dy):
+def _seq_bwd(var, x, dt, A, B, C, h0s, n, dy):
     def chunk(carry, xs):
         c, dA = carry
-        c, (dx, ddt, dA_k, dB, dC) = _chunk_grads(var, *xs[:2], A, *xs[2:5], c, xs[5])
+        i, xs = xs[0], xs[1:]
+        c, (dx, ddt, dA_k, dB, dC) = _chunk_grads(
+            var, *xs[:2], A, *xs[2:5], c, xs[5], _active(n, i, x.shape[1])
+        )
         return (c, dA + dA_k), (dx, ddt, dB, dC)
 
     init = (jnp.zeros_like(h0s[0]), jnp.zeros_like(A))
-    (_, dA), (dx, ddt, dB, dC) = jax.lax.scan(chunk, init, (x, dt, B, C, h0s, dy), reverse=True)
+    chunks = (jnp.arange(x.shape[0]), x, dt, B, C, h0s, dy)
+    (_, dA), (dx, ddt, dB, dC) = jax.lax.scan(chunk, init, chunks, reverse=True)
     return dx, ddt, dA, dB, dC
 
 
@@ -350,18 +383,27 @@ def _assoc_bwd(var, x, dt, A, B, C, h0s, dy):
 # ----------------------------------------------------------------------------- custom VJP
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
-def _core(x, dt, A, B, C, var, mode):
-    return _core_fwd(x, dt, A, B, C, var, mode)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(6, 7))
+def _core(x, dt, A, B, C, n, var, mode):
+    """The scan of (nc, K, Bt, ...) inputs; with ``n`` (a traced count, sequential mode) only
+    its first ``n`` steps are computed, the later outputs are zeros."""
+    return _core_fwd(x, dt, A, B, C, n, var, mode)[0]
 
 
-def _core_fwd(x, dt, A, B, C, var, mode):
-    y, h0 = (_seq_fwd if mode == "sequential" else _assoc_fwd)(var, x, dt, A, B, C)
-    return y, (x, dt, A, B, C, h0)  # h0: each chunk's start state, (nc, Bt, *state)
+def _core_fwd(x, dt, A, B, C, n, var, mode):
+    if mode == "sequential":
+        y, h0 = _seq_fwd(var, x, dt, A, B, C, n)
+    else:
+        assert n is None, "the associative mode runs every step"
+        y, h0 = _assoc_fwd(var, x, dt, A, B, C)
+    return y, (x, dt, A, B, C, h0, n)  # h0: each chunk's start state, (nc, Bt, *state)
 
 
 def _core_bwd(var, mode, res, dy):
-    return (_seq_bwd if mode == "sequential" else _assoc_bwd)(var, *res, dy)
+    *res, n = res
+    if mode == "sequential":
+        return (*_seq_bwd(var, *res, n, dy), None)
+    return (*_assoc_bwd(var, *res, dy), None)
 
 
 _core.defvjp(_core_fwd, _core_bwd)
@@ -378,6 +420,7 @@ def _linear_scan(
     mode: str,
     reverse: bool,
     checkpoint: bool,
+    lengths: Array | None = None,
 ) -> Array:
     """``y_t = <C_t, h_t>`` of ``h_t = exp(dt_t A) h_{t-1} + dt_t x_t B_t``, both modes.
 
@@ -389,6 +432,10 @@ def _linear_scan(
       reverse: scan right to left (h_t depends on t..L-1).
       checkpoint: keep only the inputs for backward and recompute the forward (its per-chunk
         states) there too.
+      lengths: optional (Bt,) int, each row's steps before which ``dt`` is not 0 (the caller
+        zeroes it after): the sequential mode, left to right, then runs each batch block only
+        to its longest row, the rows sorted by length so that a block's are alike. The
+        outputs after a row's length are garbage (zeros or readouts of the held state).
 
     Returns:
       The readouts, (Bt, L, ...).
@@ -396,18 +443,41 @@ def _linear_scan(
     if mode not in SCAN_MODES:
         raise ValueError(f"unknown scan mode {mode!r}; expected one of {SCAN_MODES}")
     batch = x.shape[0]
+    if mode != "sequential" or reverse:
+        lengths = None  # those run every step
     state_bytes = math.prod(_state_shape(var, x[0, 0], dt[0, 0], B[0, 0])) * x.dtype.itemsize
     rows = _rows_per_block(state_bytes)
     if rows >= batch:
-        return _scan_rows(var, x, dt, A, B, C, mode, reverse, checkpoint)
+        n = None if lengths is None else jnp.max(lengths)
+        return _scan_rows(var, x, dt, A, B, C, n, mode, reverse, checkpoint)
     # Batch blocks, one after the other. Padded rows are all zero: dt = 0 leaves them at h = 0.
     nb = -(-batch // rows)
     pad = lambda v: jnp.pad(v, [(0, nb * rows - batch)] + [(0, 0)] * (v.ndim - 1))  # noqa: E731
-    blocks = tuple(pad(v).reshape(nb, rows, *v.shape[1:]) for v in (x, dt, B, C))
+    inputs, n = (x, dt, B, C), None
+    if lengths is not None:
+        order = jnp.argsort(lengths)
+        inputs = tuple(_permute_rows(v, order) for v in inputs)
+        n = pad(lengths[order]).reshape(nb, rows).max(1)
+    blocks = tuple(pad(v).reshape(nb, rows, *v.shape[1:]) for v in inputs)
     y = jax.lax.map(
-        lambda v: _scan_rows(var, v[0], v[1], A, v[2], v[3], mode, reverse, checkpoint), blocks
+        lambda v: _scan_rows(var, v[0], v[1], A, v[2], v[3], v[4], mode, reverse, checkpoint),
+        (*blocks, n),
     )
-    return y.reshape(nb * rows, *y.shape[2:])[:batch]
+    y = y.reshape(nb * rows, *y.shape[2:])[:batch]
+    return y if lengths is None else _permute_rows(y, jnp.argsort(order))
+
+
+@jax.custom_vjp
+def _permute_rows(v: Array, order: Array) -> Array:
+    """``v[order]`` for a permutation ``order``, whose gradient is the inverse permutation's
+    gather rather than autodiff's scatter-add."""
+    return v[order]
+
+
+_permute_rows.defvjp(
+    lambda v, order: (v[order], order),
+    lambda order, g: (_permute_rows(g, jnp.argsort(order)), None),
+)
 
 
 def _rows_per_block(state_bytes: int) -> int:
@@ -419,7 +489,7 @@ def _rows_per_block(state_bytes: int) -> int:
     return max(1, _BLOCK_BYTES // state_bytes)
 
 
-def _scan_rows(var, x, dt, A, B, C, mode, reverse, checkpoint):
+def _scan_rows(var, x, dt, A, B, C, n, mode, reverse, checkpoint):
     batch, length = x.shape[:2]
     inputs = (x, dt, B, C)
     if reverse:
@@ -433,7 +503,7 @@ def _scan_rows(var, x, dt, A, B, C, mode, reverse, checkpoint):
     core = lambda *a: _core(*a, var, mode)  # noqa: E731
     if checkpoint:
         core = jax.checkpoint(core)
-    y = jnp.moveaxis(core(x, dt, A, B, C), 2, 0).reshape(batch, nc * k, *x.shape[3:])[:, :length]
+    y = jnp.moveaxis(core(x, dt, A, B, C, n), 2, 0).reshape(batch, nc * k, *x.shape[3:])[:, :length]
     return jnp.flip(y, 1) if reverse else y
 
 
@@ -452,6 +522,7 @@ def selective_scan(
     reverse: bool = False,
     checkpoint: bool = False,
     mask: Array | None = None,
+    lengths: Array | None = None,
 ) -> Array:
     """Mamba-1 selective scan (S6), one decay per channel and state.
 
@@ -469,6 +540,10 @@ def selective_scan(
         start states, (B, L/K, D, N)).
       mask: optional (B, L) bool; False steps leave the state unchanged (their outputs still
         read the carried state: y_t = <C_t, h_{t-1}> + D x_t).
+      lengths: optional (B,) int; row b ends at step ``lengths[b]``: the steps after leave the
+        state unchanged and read none of it out (y_t = D x_t). The sequential mode (not
+        reversed) does not compute them: it runs each batch block only to its longest row
+        (``_linear_scan``), so padding costs no scan steps. With ``mask`` too, both apply.
 
     Returns:
       y, (B, L, D), in ``x.dtype``.
@@ -476,10 +551,27 @@ def selective_scan(
     mode = mode or default_scan_mode()
     cdt = _compute_dtype(x, delta, A, B, C, D)
     x_, delta, A, B, C, D = (v.astype(cdt) for v in (x, delta, A, B, C, D))
+    mask, live = _with_lengths(mask, lengths, x.shape[1])
     if mask is not None:
         delta = jnp.where(mask[..., None], delta, 0.0)  # before exp: decay 1, input 0
-    y = _linear_scan(_S6, x_, delta, A.T, B, C, mode=mode, reverse=reverse, checkpoint=checkpoint)
-    return (y + D * x_).astype(x.dtype)
+    y = _linear_scan(_S6, x_, delta, A.T, B, C, mode=mode, reverse=reverse,
+                     checkpoint=checkpoint, lengths=lengths)
+    return (_live_outputs(y, live) + D * x_).astype(x.dtype)
+
+
+def _with_lengths(mask: Array | None, lengths: Array | None, length: int):
+    """``(mask, live)``: the step mask with each row's steps after ``lengths`` masked out too,
+    and those steps as a (B, L) bool (None without ``lengths``)."""
+    if lengths is None:
+        return mask, None
+    live = jnp.arange(length) < jnp.asarray(lengths)[:, None]
+    return (live if mask is None else mask & live), live
+
+
+def _live_outputs(y: Array, live: Array | None) -> Array:
+    if live is None:
+        return y
+    return jnp.where(live.reshape(live.shape + (1,) * (y.ndim - 2)), y, jnp.zeros((), y.dtype))
 
 
 def selective_scan_step(
@@ -527,6 +619,7 @@ def selective_scan_ssd(
     reverse: bool = False,
     checkpoint: bool = False,
     mask: Array | None = None,
+    lengths: Array | None = None,
 ) -> Array:
     """Mamba-2 scan: one scalar decay per head, state (P, N) per head, B/C shared per group.
 
@@ -540,7 +633,7 @@ def selective_scan_ssd(
       A: negative decay rate per head, (H,).
       B, C: (B, L, G, N); G (ngroups) divides H.
       D: skip connection per head, (H,).
-      mode, reverse, checkpoint, mask: as in :func:`selective_scan`.
+      mode, reverse, checkpoint, mask, lengths: as in :func:`selective_scan`.
 
     Returns:
       y, (B, L, H, P), in ``x.dtype``.
@@ -550,10 +643,12 @@ def selective_scan_ssd(
     x_, dt, A, B, C, D = (v.astype(cdt) for v in (x, dt, A, B, C, D))
     nheads = x_.shape[2]
     B, C = _repeat_groups(B, nheads), _repeat_groups(C, nheads)
+    mask, live = _with_lengths(mask, lengths, x.shape[1])
     if mask is not None:
         dt = jnp.where(mask[..., None], dt, 0.0)
-    y = _linear_scan(_SSD, x_, dt, A, B, C, mode=mode, reverse=reverse, checkpoint=checkpoint)
-    return (y + D[:, None] * x_).astype(x.dtype)
+    y = _linear_scan(_SSD, x_, dt, A, B, C, mode=mode, reverse=reverse,
+                     checkpoint=checkpoint, lengths=lengths)
+    return (_live_outputs(y, live) + D[:, None] * x_).astype(x.dtype)
 
 
 def selective_scan_ssd_step(
