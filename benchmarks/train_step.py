@@ -152,20 +152,28 @@ def _timed(step, n_min, n_max, budget_s, sync):
     return times
 
 
-def run_jax(config, tc, batch, model, stage, a):
-    import jax
+def jax_train_inputs(tc, batch, model, stage):
+    """``(graphdef, tx, state, batch on the device)`` for ``steps.make_train_step``: the model
+    split once, the training loop's optimizer (``loop.make_tx``)."""
     import jax.numpy as jnp
 
     from mambaplace_jax.models import split_model
     from mambaplace_jax.train import loop, steps
 
-    from mambaplace_jax.nn import pointnet
-
     graphdef, params, rest = split_model(model)
     frozen = model.object_encoder.cfg.pointnet_frozen
     tx = loop.make_tx(stage, tc, params, 1000, freeze_pointnet=frozen)
     state = steps.TrainState.create(params, rest, tx)
-    jb = {k: jnp.asarray(v) for k, v in batch.items()}
+    return graphdef, tx, state, {k: jnp.asarray(v) for k, v in batch.items()}
+
+
+def run_jax(config, tc, batch, model, stage, a):
+    import jax
+
+    from mambaplace_jax.nn import pointnet
+    from mambaplace_jax.train import loop, steps
+
+    graphdef, tx, state, jb = jax_train_inputs(tc, batch, model, stage)
     rng = jax.random.PRNGKey(0)
     fn = jax.jit(steps.make_train_step(graphdef, tx, loop.make_stage(stage, config)), donate_argnums=0)
     t0 = time.perf_counter()

@@ -11,17 +11,13 @@ import statistics, sys, time
 import jax, jax.numpy as jnp
 import numpy as np
 
-from benchmarks.train_step import _setup, loadavg
-from mambaplace_jax.models import split_model
+from benchmarks.train_step import _setup, jax_train_inputs, loadavg
 from mambaplace_jax.nn import mamba
 from mambaplace_jax.train import loop, steps
 
 family, stage, rounds = sys.argv[1], sys.argv[2], int(sys.argv[3])
 config, tc, _, batch, _, model = _setup(family, stage, "small", None)
-graphdef, params, rest = split_model(model)
-tx = loop.make_tx(stage, tc, params, 1000)
-state = steps.TrainState.create(params, rest, tx)
-jb = {k: jnp.asarray(v) for k, v in batch.items()}
+graphdef, tx, state, jb = jax_train_inputs(tc, batch, model, stage)
 rng = jax.random.PRNGKey(0)
 print("objects per cell:", np.bincount(batch["object_mask"].sum(1)).nonzero()[0].tolist(), "load", loadavg())
 

@@ -6,19 +6,15 @@ against the same step with `selective_scan` replaced by a trivial function of th
 """
 import statistics, sys, time
 
-import jax, jax.numpy as jnp
+import jax
 
-from benchmarks.train_step import _setup, loadavg
-from mambaplace_jax.models import split_model
+from benchmarks.train_step import _setup, jax_train_inputs, loadavg
 from mambaplace_jax.nn import mamba
 from mambaplace_jax.train import loop, steps
 
 family, stage = sys.argv[1], sys.argv[2]
 config, tc, _, batch, _, model = _setup(family, stage, "small", None)
-graphdef, params, rest = split_model(model)
-tx = loop.make_tx(stage, tc, params, 1000)
-state = steps.TrainState.create(params, rest, tx)
-jb = {k: jnp.asarray(v) for k, v in batch.items()}
+graphdef, tx, state, jb = jax_train_inputs(tc, batch, model, stage)
 rng = jax.random.PRNGKey(0)
 real, calls = mamba.selective_scan, []
 
