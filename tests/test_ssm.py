@@ -206,7 +206,7 @@ def test_lengths_end_rows_and_match_autodiff(variant, reverse, monkeypatch):
     """``lengths`` against jax.grad of the plain recurrence with those steps masked and their
     outputs D x_t, fp64: 5 rows of lengths 10, 0, 4, 7, 1 (sorted into blocks of 2, one padded
     row) and holes in the mask too, L = 10 in chunks of 3 (chunks wholly and partly past a
-    block's longest row), both modes."""
+    block's longest row), both modes, and with ``checkpoint``."""
     rng = np.random.default_rng(8)
     if variant == "s6":
         args, scan, ref = _s6_inputs(rng, np.float64, 5, length=10), ssm.selective_scan, _s6_jnp
@@ -225,10 +225,11 @@ def test_lengths_end_rows_and_match_autodiff(variant, reverse, monkeypatch):
                 skip = a[-1] * a[0] if variant == "s6" else a[-1][:, None] * a[0]
                 return jnp.where(live.reshape(live.shape + (1,) * (y.ndim - 2)), y, skip)
             want = _grads(want_fn, args, weight)
-            for mode in MODES:
-                got = _grads(lambda *a: scan(*a, mode=mode, reverse=reverse, mask=mask, lengths=lengths), args, weight)
+            for mode, ck in [(m, False) for m in MODES] + [("sequential", True)]:
+                got = _grads(lambda *a: scan(*a, mode=mode, reverse=reverse, checkpoint=ck, mask=mask,
+                                             lengths=lengths), args, weight)
                 for name, g, w in zip("x delta A B C D".split(), got, want, strict=True):
-                    np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-10, err_msg=f"{mode} d{name}")
+                    np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-10, err_msg=f"{mode} {ck} d{name}")
                 y = jax.jit(lambda *a: scan(*a, mode=mode, reverse=reverse, mask=mask, lengths=lengths))(*args)
                 np.testing.assert_allclose(y, want_fn(*args), rtol=1e-10, atol=1e-10, err_msg=mode)
 
