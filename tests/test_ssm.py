@@ -257,6 +257,13 @@ def test_sequential_mode_does_not_run_steps_past_the_lengths(variant, monkeypatc
     assert all(np.isfinite(g[live] if g.ndim > 2 else g).all() for g in grads[:5])
 
 
+def test_lengths_must_be_one_integer_per_row():
+    args = _s6_inputs(np.random.default_rng(10), np.float32, 3, length=5)
+    for bad in (jnp.asarray([[2], [3], [4]]), jnp.asarray([2, 3]), jnp.asarray([2.0, 3.0, 4.0])):
+        with pytest.raises(ValueError, match=r"lengths must be \(3,\) integers"):
+            ssm.selective_scan(*args, lengths=bad)
+
+
 def _eqns(jaxpr):
     """Every equation of ``jaxpr``, those of loop bodies and custom rules included."""
     for eqn in jaxpr.eqns:

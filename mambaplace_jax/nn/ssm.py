@@ -551,7 +551,7 @@ def selective_scan(
     mode = mode or default_scan_mode()
     cdt = _compute_dtype(x, delta, A, B, C, D)
     x_, delta, A, B, C, D = (v.astype(cdt) for v in (x, delta, A, B, C, D))
-    mask, live = _with_lengths(mask, lengths, x.shape[1])
+    mask, live = _with_lengths(mask, lengths, x.shape)
     if mask is not None:
         delta = jnp.where(mask[..., None], delta, 0.0)  # before exp: decay 1, input 0
     y = _linear_scan(_S6, x_, delta, A.T, B, C, mode=mode, reverse=reverse,
@@ -559,12 +559,17 @@ def selective_scan(
     return (_live_outputs(y, live) + D * x_).astype(x.dtype)
 
 
-def _with_lengths(mask: Array | None, lengths: Array | None, length: int):
-    """``(mask, live)``: the step mask with each row's steps after ``lengths`` masked out too,
-    and those steps as a (B, L) bool (None without ``lengths``)."""
+def _with_lengths(mask: Array | None, lengths: Array | None, shape: tuple[int, ...]):
+    """``(mask, live)`` for inputs of ``shape`` (B, L, ...): the step mask with each row's steps
+    after ``lengths`` masked out too, and the steps before as a (B, L) bool (None without
+    ``lengths``)."""
     if lengths is None:
         return mask, None
-    live = jnp.arange(length) < jnp.asarray(lengths)[:, None]
+    lengths = jnp.asarray(lengths)
+    if lengths.shape != shape[:1] or not jnp.issubdtype(lengths.dtype, jnp.integer):
+        raise ValueError(f"lengths must be ({shape[0]},) integers, one per batch row; got "
+                         f"{lengths.dtype}{list(lengths.shape)}")
+    live = jnp.arange(shape[1]) < lengths[:, None]
     return (live if mask is None else mask & live), live
 
 
@@ -643,7 +648,7 @@ def selective_scan_ssd(
     x_, dt, A, B, C, D = (v.astype(cdt) for v in (x, dt, A, B, C, D))
     nheads = x_.shape[2]
     B, C = _repeat_groups(B, nheads), _repeat_groups(C, nheads)
-    mask, live = _with_lengths(mask, lengths, x.shape[1])
+    mask, live = _with_lengths(mask, lengths, x.shape)
     if mask is not None:
         dt = jnp.where(mask[..., None], dt, 0.0)
     y = _linear_scan(_SSD, x_, dt, A, B, C, mode=mode, reverse=reverse,
