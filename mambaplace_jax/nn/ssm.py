@@ -470,8 +470,8 @@ def _linear_scan(
 @jax.custom_vjp
 def _permute_rows(v: Array, order: Array) -> Array:
     """``v[order]`` for a permutation ``order``, whose gradient is the inverse permutation's
-    gather rather than autodiff's scatter-add (the (64, 28, 256) scan's fwd+bwd ~4 % faster,
-    ``benchmarks/results/scan_lengths/permute.log``)."""
+    gather rather than autodiff's scatter-add (the (64, 28, 256) scan's fwd+bwd 10.8 against
+    11.7 ms, ``benchmarks/results/scan_lengths/scan.log``)."""
     return v[order]
 
 
