@@ -517,7 +517,8 @@ def tables(runs: list[dict]) -> str:
              ", ".join(map(str, b["seed_pairs"])), f"{b['queries']:,}", f"{b['difference']:+.4f}",
              f"[{b['ci95'][0]:+.4f}, {b['ci95'][1]:+.4f}]"] for b in s["bootstrap"]])
     lines += ["**Cost** (mean over the seeds; the 2-core VM, two runs at a time beside other "
-              "work, so read them as ratios between rows)", ""]
+              "work, so read them as ratios between rows; evaluate's queries/s moved several-fold "
+              "with what ran beside it: BENCHMARKS.md has it measured one run at a time)", ""]
     lines += _table(["family", "coarse / fine params", "coarse samples/s", "fine samples/s",
                      "coarse wall per epoch", "peak RSS", "evaluate test queries/s"], [
         [f"`{fam}`", f"{v['params']['coarse']:,} / {v['params']['fine']:,}",

@@ -172,10 +172,10 @@ def test_tables_and_bootstrap_from_run_files_alone(tmp_path):
         run = _fake_run("text2loc", 0, 0.3 + frac / 4, 0.2, fraction=frac, poses=poses)
         (runs / f"t2l-{frac}.json").write_text(json.dumps(run))
     md = tmp_path / "RESULTS.md"
-    md.write_text(f"intro\n{study.TABLE_BEGIN}\nold\n{study.TABLE_END}\nafter\n")
+    md.write_text(f"intro\n{study.TABLE_BEGIN}\nthe stale table\n{study.TABLE_END}\nafter\n")
     text = study.write_tables(tmp_path, md)
     doc = md.read_text()
-    assert doc.startswith("intro\n") and doc.endswith("after\n") and "old" not in doc
+    assert doc.startswith("intro\n") and doc.endswith("after\n") and "the stale table" not in doc
     assert text in doc
     assert "| `mambaplace` coarse R@5 | 0.500 | 0.510 | 0.520 |" in text  # the curves table
     s = json.loads((tmp_path / "summary.json").read_text())
