@@ -1,7 +1,7 @@
 """Evaluation with the originals' random FPS start against ours (always point 0).
 
 The originals call ``torch_cluster.fps`` with ``random_start=True`` in evaluation too; we start
-at point 0 there so that an evaluation is reproducible (``model.fps_random_start`` applies to
+at point 0 there so that an evaluation is reproducible (``model.pointnet.fps_start`` applies to
 training only). This measures what that costs: the evaluation of one work dir with PointNet++
 object features, once with FPS from point 0 and ``--repeats`` times with random starts (a new
 draw per batch), on the same split.

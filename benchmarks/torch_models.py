@@ -573,7 +573,7 @@ class TorchObjectEncoder(nn.Module):
         elif use("class"):
             rgb = batch["rgb"] if use("color") else torch.zeros_like(batch["rgb"])
             start = None
-            if self.training and cfg.fps_random_start:
+            if self.training and cfg.pointnet.fps_start == "random":
                 start = random_fps_start(batch["xyz"].shape[:2], batch["xyz"].shape[2])
             f2 = self.pointnet(batch["xyz"], rgb, object_mask, start)
             feats.append(self.mlp_pointnet(f2, object_mask))

@@ -63,7 +63,10 @@ def base_config(family: str, size: str) -> ml_collections.ConfigDict:
         object_features=("class", "color", "position", "num"),
         num_points_mean=1826.6844940968194,  # reference standardization of the raw point count
         num_points_std=2516.8905096993817,
-        fps_random_start=True,
+        # PointNet++ farthest-point sampling start: "random" per object, stage and step in
+        # training (the originals' torch_cluster.fps default), "first" (point 0) throughout.
+        # Evaluation always starts at point 0, so that it is reproducible.
+        pointnet=ml_collections.ConfigDict(dict(fps_start="random")),
         # The class feature from the object's label (the reference's --class_embed) instead of
         # PointNet++: PointNet++ costs seconds per CPU step, so the CPU sizes use the label.
         class_embed=not paper,
@@ -253,7 +256,7 @@ _NUMBER = {  # key -> (lower bound, bound included, upper bound or None, bound i
     "train.fine.pmc_prob": (0.0, True, 1.0, True),
     "train.fine.pmc_threshold": (0.0, True, 1.0, True),
 }
-_BOOL = ("model.reference_quirks", "model.fps_random_start", "model.class_embed",
+_BOOL = ("model.reference_quirks", "model.class_embed",
          "model.text.tam_mamba", "model.text.tam_residual_attention", "model.cell.pcm_residual",
          "train.coarse.shuffle_hints", "train.coarse.flip_poses", "train.pointnet_freeze")
 _STRING = ("data.dir", "data.cache_dir", "model.text.t5_dir", "train.pointnet_checkpoint")
@@ -267,7 +270,7 @@ def _enums() -> dict[str, tuple]:
 
     return {"size": SIZES, "data.preset": tuple(PRESETS), "model.family": FAMILIES,
             "model.scan_mode": ("",) + tuple(SCAN_MODES), "model.text.backbone": mc.BACKBONES,
-            "model.text.tam_head": mc.TAM_HEADS,
+            "model.text.tam_head": mc.TAM_HEADS, "model.pointnet.fps_start": mc.FPS_STARTS,
             "model.fine.fusion": ("",) + tuple(sorted(set(mc.FINE_FUSION.values()))),
             "train.fine.object_order": ("stored", "matched_first")}
 

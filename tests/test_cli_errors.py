@@ -102,6 +102,7 @@ def no_val_city(tiny_city, tmp_path_factory):
     (["--config.eval.retrieval_k=(1, 50)"], "at most max(eval.top_k)"),
     (["--config.model.object_features=('bogus',)"], "model config: object_features"),
     (["--config.model.text.tam_head=bogus"], "--config.model.text.tam_head='bogus'"),
+    (["--config.model.pointnet.fps_start=last"], "--config.model.pointnet.fps_start='last'"),
 ])
 def test_bad_config_is_one_line_before_anything_is_written(tiny_city, tmp_path, capsys, args,
                                                            message):

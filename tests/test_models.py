@@ -1,5 +1,6 @@
 """Models: shapes, L2 norms, mask invariance, jit, BatchNorm / dropout behaviour (no torch)."""
 
+import dataclasses
 import json
 
 import jax
@@ -10,7 +11,8 @@ from flax import nnx
 
 from mambaplace_jax.config import base_config
 from mambaplace_jax.convert import torch_param_table
-from mambaplace_jax.models import TORCH_RENAMES, ModelConfig, build_model, conversion_kwargs
+from mambaplace_jax.models import (TORCH_RENAMES, ModelConfig, PointNetConfig, build_model,
+                                   conversion_kwargs)
 
 FAMILIES = ("text2loc", "mambaplace", "mambaplace_release")
 B, M, P, T, V = 4, 6, 8, 5, 20
@@ -374,14 +376,28 @@ def test_tam_head_default_and_the_pre_switch_configs():
         ModelConfig.from_config(c.model, vocab_size=V)
 
 
+def test_fps_start_default_and_the_configs_with_the_old_bool():
+    c = base_config("text2loc", "small")
+    assert ModelConfig.from_config(c.model, vocab_size=V).pointnet.fps_start == "random"
+    for old_bool, start in ((True, "random"), (False, "first")):
+        old = c.model.to_dict()
+        del old["pointnet"]
+        old["fps_random_start"] = old_bool  # a config.json written before model.pointnet
+        assert ModelConfig.from_config(old, vocab_size=V).pointnet.fps_start == start
+    c.model.pointnet.fps_start = "last"
+    with pytest.raises(ValueError, match="pointnet.fps_start"):
+        ModelConfig.from_config(c.model, vocab_size=V)
+
+
 @pytest.mark.parametrize("random_start", [True, False])
 def test_pointnet_fps_start_random_in_training_first_otherwise(random_start):
-    """``model.fps_random_start``: with a key (a train step folds the step into it) each call
+    """``model.pointnet.fps_start`` (random | first): with a key (a train step folds the step into it) each call
     draws new starts, per object and per SA stage, as the originals' ``fps(random_start=True)``;
     without one (evaluation), or with the switch off, FPS starts at point 0, reproducibly."""
     from mambaplace_jax.nn.pointnet import random_fps_start
 
-    cfg = make_cfg("text2loc", pointnet=True, fps_random_start=random_start)
+    cfg = dataclasses.replace(make_cfg("text2loc", pointnet=True), pointnet=PointNetConfig(
+        fps_start="random" if random_start else "first"))
     model = build_model(cfg, "coarse", rngs=nnx.Rngs(0))
     batch = make_batch(m=4)
     graphdef, state = nnx.split(model.object_encoder)

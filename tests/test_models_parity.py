@@ -141,10 +141,10 @@ VOCAB = 40
 DENSE_P = 16  # points per object (PointNet++ stages: 16 -> 8 -> 4 -> 2)
 
 
-def dense_cfg(family, *, class_embed=False, backbone="embedding", dropout=0.1, fps_random_start=True):
+def dense_cfg(family, *, class_embed=False, backbone="embedding", dropout=0.1, fps_start="random"):
     m = base_config(family, "tiny").model
     m.class_embed, m.text.backbone, m.dropout = class_embed, backbone, dropout
-    m.fps_random_start = fps_random_start
+    m.pointnet.fps_start = fps_start
     return ModelConfig.from_config(m, vocab_size=VOCAB)
 
 
@@ -236,7 +236,7 @@ def test_dense_torch_model_matches_ours_train(family, stage):
     """Train mode, dropout 0, FPS from point 0: the loss, every gradient and every BatchNorm
     running variance after the step agree (class features from PointNet++ in the coarse stage,
     from the label embedding in the fine stage, to keep the test short)."""
-    cfg = dense_cfg(family, class_embed=stage == "fine", dropout=0.0, fps_random_start=False)
+    cfg = dense_cfg(family, class_embed=stage == "fine", dropout=0.0, fps_start="first")
     ref, model = dense_pair(cfg, stage, seed=21)
     table = torch_param_table(model)
     batch = tm.random_batch(cfg, stage, 4, num_points=DENSE_P, seed=22, invalid_last=True)

@@ -15,7 +15,8 @@ from mambaplace_jax.nn.pointnet import PointNet2
 from .cell_encoder import CellEncoder
 from .coarse import CoarseModel
 from .common import MambaBlock, l2_normalize
-from .config import (CellConfig, FineConfig, Mamba2Config, MambaConfig, ModelConfig, TextConfig)
+from .config import (CellConfig, FineConfig, Mamba2Config, MambaConfig, ModelConfig, PointNetConfig,
+                     TextConfig)
 from .fine import FineModel, OffsetMLP
 from .language_encoder import LanguageEncoder
 from .object_encoder import ObjectEncoder
@@ -60,6 +61,6 @@ def merge(graphdef, params, rest) -> nnx.Module:
 __all__ = [
     "STAGES", "TORCH_IGNORE", "TORCH_RENAMES", "CellConfig", "CellEncoder", "CoarseModel",
     "FineConfig", "FineModel", "LanguageEncoder", "Mamba2Config", "MambaBlock", "MambaConfig",
-    "ModelConfig", "ObjectEncoder", "OffsetMLP", "TextConfig", "build_model", "conversion_kwargs",
-    "l2_normalize", "merge", "split_model",
+    "ModelConfig", "ObjectEncoder", "OffsetMLP", "PointNetConfig", "TextConfig", "build_model",
+    "conversion_kwargs", "l2_normalize", "merge", "split_model",
 ]

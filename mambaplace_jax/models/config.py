@@ -19,6 +19,7 @@ BACKBONES = ("embedding", "t5")
 OBJECT_FEATURES = ("class", "color", "position", "num")  # the reference's concatenation order
 FINE_FUSION = {"text2loc": "ccat", "mambaplace": "ccam", "mambaplace_release": "ccam_release"}
 TAM_HEADS = ("none", "per_hint", "after_pool")
+FPS_STARTS = ("random", "first")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +68,13 @@ class CellConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PointNetConfig:
+    # "random": FPS starts drawn per object, stage and step in training (the originals'
+    # torch_cluster.fps default); "first": point 0. Evaluation always starts at point 0.
+    fps_start: str = "random"
+
+
+@dataclasses.dataclass(frozen=True)
 class FineConfig:
     decoder_layers: int = 2
     heads: int = 4
@@ -86,7 +94,6 @@ class ModelConfig:
     object_features: tuple[str, ...] = OBJECT_FEATURES
     num_points_mean: float = 1826.6844940968194
     num_points_std: float = 2516.8905096993817
-    fps_random_start: bool = True
     class_embed: bool = False  # the reference's --class_embed: class feature from the label
     # PointNet++ frozen: eval mode, no gradient (object_encoder.frozen_pointnet_features). Set
     # from the config's train.pointnet_freeze by workdir.build_stage_model, not from `model`.
@@ -97,6 +104,7 @@ class ModelConfig:
     mamba: MambaConfig = MambaConfig()
     mamba2: Mamba2Config = Mamba2Config()
     cell: CellConfig = CellConfig()
+    pointnet: PointNetConfig = PointNetConfig()
     fine: FineConfig = FineConfig()
 
     def __post_init__(self):
@@ -104,6 +112,9 @@ class ModelConfig:
             raise ValueError(f"unknown model family {self.family!r}; choose one of {FAMILIES}")
         if self.text.backbone not in BACKBONES:
             raise ValueError(f"unknown text backbone {self.text.backbone!r}; choose one of {BACKBONES}")
+        if self.pointnet.fps_start not in FPS_STARTS:
+            raise ValueError(f"unknown pointnet.fps_start {self.pointnet.fps_start!r}; "
+                             f"choose one of {FPS_STARTS}")
         if self.text.tam_head not in TAM_HEADS:
             raise ValueError(f"unknown text.tam_head {self.text.tam_head!r}; choose one of {TAM_HEADS}")
         if self.fine.fusion and self.fine.fusion not in FINE_FUSION.values():
@@ -135,13 +146,16 @@ class ModelConfig:
         if d.get("family", "mambaplace") == "mambaplace" and "tam_head" not in text:
             # configs saved before the switch existed had the head after the pool
             d["text"] = {**text, "tam_head": "after_pool"}
+        if "fps_random_start" in d and "pointnet" not in d:
+            # configs saved before model.pointnet.fps_start had the bool model.fps_random_start
+            d["pointnet"] = {"fps_start": "random" if d["fps_random_start"] else "first"}
 
         def sub(klass, key, **extra):
             names = {f.name for f in dataclasses.fields(klass)} - set(extra)
             values = _to_dict(d.get(key, {}))
             return klass(**{k: v for k, v in values.items() if k in names}, **extra)
 
-        nested = {"text", "mamba", "mamba2", "cell", "fine"}
+        nested = {"text", "mamba", "mamba2", "cell", "fine", "pointnet"}
         top = {f.name for f in dataclasses.fields(cls)} - nested
         kwargs = {k: v for k, v in d.items() if k in top}
         if "object_features" in kwargs:
@@ -150,7 +164,8 @@ class ModelConfig:
             kwargs["scan_mode"] = None
         cfg = cls(**kwargs, text=sub(TextConfig, "text", vocab_size=vocab_size),
                   mamba=sub(MambaConfig, "mamba"), mamba2=sub(Mamba2Config, "mamba2"),
-                  cell=sub(CellConfig, "cell"), fine=sub(FineConfig, "fine"))
+                  cell=sub(CellConfig, "cell"), fine=sub(FineConfig, "fine"),
+                  pointnet=sub(PointNetConfig, "pointnet"))
         cfg.check_t5_width()
         return cfg
 

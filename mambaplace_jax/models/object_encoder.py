@@ -142,7 +142,7 @@ class ObjectEncoder(nnx.Module):
             statistics. Outputs of the other slots are finite but meaningless.
           train: BatchNorm batch statistics (PointNet: per cell, as the reference; a frozen
             PointNet++ stays in eval mode).
-          rng: when given and ``fps_random_start``, the PointNet FPS start points are drawn from
+          rng: when given and ``pointnet.fps_start == "random"``, the PointNet FPS start points are drawn from
             it (the reference's ``random_start=True``); otherwise, and always with
             ``pointnet_frozen``, FPS starts at point 0.
 
@@ -168,7 +168,7 @@ class ObjectEncoder(nnx.Module):
                                                   object_mask=object_mask, slots=slots)
                 else:
                     start = None
-                    if rng is not None and cfg.fps_random_start:
+                    if rng is not None and cfg.pointnet.fps_start == "random":
                         start = random_fps_start(rng, xyz.shape[:2], xyz.shape[2])
                     f2 = self.pointnet(xyz, rgb, object_mask=object_mask, fps_start=start,
                                        slots=slots, train=train)["features2"]

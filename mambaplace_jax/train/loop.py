@@ -75,7 +75,7 @@ def make_iterator(stage: str, data: SplitData, config, tokenizer, *, train: bool
 
 def make_stage(stage: str, config) -> steps.Stage:
     if stage == "pointnet":
-        return steps.Stage("pointnet", steps.pointnet_loss)
+        return steps.Stage("pointnet", steps.make_pointnet_loss(config.model.pointnet.fps_start))
     if stage == "coarse":
         return steps.Stage("coarse", steps.make_coarse_loss(config.train.coarse.temperature))
     return steps.Stage("fine", steps.make_fine_loss(config.train.fine.offset_weight))

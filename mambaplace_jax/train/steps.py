@@ -58,25 +58,30 @@ def _accuracy(logits, labels, valid):
     return hit.sum() / jnp.maximum(valid.sum(), 1)
 
 
-def pointnet_loss(model, batch, rng, train):
-    """Class + colour cross-entropy of the PointNet classifier on a batch of objects."""
-    valid = batch["valid"]
-    out = model(batch["xyz"], batch["rgb"], object_mask=valid, fps_start=_fps_start(batch, rng),
-                train=train, rng=rng)
-    l_cls = losses.cross_entropy(out["class_logits"], batch["object_label"], valid)
-    l_col = losses.cross_entropy(out["color_logits"], batch["object_color_label"], valid)
-    return l_cls + l_col, {"class_loss": l_cls, "color_loss": l_col,
-                           "class_acc": _accuracy(out["class_logits"], batch["object_label"], valid),
-                           "color_acc": _accuracy(out["color_logits"], batch["object_color_label"],
-                                                  valid)}
+def make_pointnet_loss(fps_start: str):
+    """Class + colour cross-entropy of the PointNet classifier on a batch of objects.
 
+    ``fps_start`` (``model.pointnet.fps_start``): "random" draws the FPS starts per object and
+    stage in each training step, as the reference (``random_start=True``); "first", and every
+    evaluation (no rng), start at point 0.
+    """
 
-def _fps_start(batch, rng):
-    """Random FPS starts per object and stage, as the reference (``random_start=True``)."""
-    if rng is None:
-        return None  # evaluation: deterministic start 0
-    return random_fps_start(jax.random.fold_in(rng, 7), batch["xyz"].shape[:-2],
-                            batch["xyz"].shape[-2])
+    def pointnet_loss(model, batch, rng, train):
+        valid = batch["valid"]
+        starts = None
+        if rng is not None and fps_start == "random":
+            starts = random_fps_start(jax.random.fold_in(rng, 7), batch["xyz"].shape[:-2],
+                                      batch["xyz"].shape[-2])
+        out = model(batch["xyz"], batch["rgb"], object_mask=valid, fps_start=starts,
+                    train=train, rng=rng)
+        l_cls = losses.cross_entropy(out["class_logits"], batch["object_label"], valid)
+        l_col = losses.cross_entropy(out["color_logits"], batch["object_color_label"], valid)
+        return l_cls + l_col, {
+            "class_loss": l_cls, "color_loss": l_col,
+            "class_acc": _accuracy(out["class_logits"], batch["object_label"], valid),
+            "color_acc": _accuracy(out["color_logits"], batch["object_color_label"], valid)}
+
+    return pointnet_loss
 
 
 def make_coarse_loss(temperature: float):
