@@ -329,6 +329,7 @@ def test_serve_without_the_library_is_one_line(workdir, tiny_city, monkeypatch, 
 def test_a_port_in_use_is_one_line_before_loading(workdir, tiny_city, capsys):
     import socket
 
+    handlers = [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)]
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
@@ -338,6 +339,8 @@ def test_a_port_in_use_is_one_line_before_loading(workdir, tiny_city, capsys):
     assert rc == 2 and "cannot listen on 127.0.0.1 port" in err and len(err.splitlines()) == 1
     rc = cli.main(["serve", "--workdir", str(workdir), "--map", str(tiny_city), "--port", "70000"])
     assert rc == 2 and "0..65535" in capsys.readouterr().err
+    # the refusals leave this process's signal handlers as they were
+    assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers
 
 
 def test_other_hosts_are_warned_about(service, monkeypatch):

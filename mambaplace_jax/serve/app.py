@@ -203,8 +203,9 @@ def cli_serve(args) -> int:
 
     from mambaplace_jax.eval.localize import Localizer
 
-    previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     sock = _bind(args.host, args.port)
+    # after the bind: a refused port must leave the caller's handlers as they were
+    previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         loc = Localizer.from_workdir(args.workdir,
                                      warn=lambda m: print(f"mambaplace serve: warning: {m}",
