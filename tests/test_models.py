@@ -389,11 +389,23 @@ def test_fps_start_default_and_the_configs_with_the_old_bool():
         ModelConfig.from_config(c.model, vocab_size=V)
 
 
+def test_training_fps_start_draws_only_for_random_with_a_key():
+    """The one place the coarse / fine object encoder and the PointNet stage's loss decide."""
+    from mambaplace_jax.nn.pointnet import training_fps_start
+
+    key = jax.random.key(0)
+    assert training_fps_start("first", key, (B, 4), P) is None
+    assert training_fps_start("random", None, (B, 4), P) is None
+    starts = np.asarray(training_fps_start("random", key, (B, 4), P))
+    assert starts.shape == (3, B, 4) and len(np.unique(starts[0])) > 1
+
+
 @pytest.mark.parametrize("random_start", [True, False])
 def test_pointnet_fps_start_random_in_training_first_otherwise(random_start):
-    """``model.pointnet.fps_start`` (random | first): with a key (a train step folds the step into it) each call
-    draws new starts, per object and per SA stage, as the originals' ``fps(random_start=True)``;
-    without one (evaluation), or with the switch off, FPS starts at point 0, reproducibly."""
+    """``model.pointnet.fps_start`` (random | first): with a key (a train step folds the step
+    into it) each call draws new starts, per object and per SA stage, as the originals'
+    ``fps(random_start=True)``; without one (evaluation), or with "first", FPS starts at point
+    0, reproducibly."""
     from mambaplace_jax.nn.pointnet import random_fps_start
 
     cfg = dataclasses.replace(make_cfg("text2loc", pointnet=True), pointnet=PointNetConfig(

@@ -35,7 +35,7 @@ from flax import nnx
 
 from mambaplace_jax.data.scene import CLASSES, KNOWN_CLASSES
 from mambaplace_jax.nn.mlp import MLP
-from mambaplace_jax.nn.pointnet import PointNet2, object_slots, random_fps_start
+from mambaplace_jax.nn.pointnet import PointNet2, object_slots, training_fps_start
 
 from .common import l2_normalize
 from .config import OBJECT_FEATURES, ModelConfig
@@ -142,9 +142,9 @@ class ObjectEncoder(nnx.Module):
             statistics. Outputs of the other slots are finite but meaningless.
           train: BatchNorm batch statistics (PointNet: per cell, as the reference; a frozen
             PointNet++ stays in eval mode).
-          rng: when given and ``pointnet.fps_start == "random"``, the PointNet FPS start points are drawn from
-            it (the reference's ``random_start=True``); otherwise, and always with
-            ``pointnet_frozen``, FPS starts at point 0.
+          rng: when given and ``pointnet.fps_start`` is "random", the PointNet FPS start points
+            are drawn from it (the reference's ``random_start=True``); otherwise, and always
+            with ``pointnet_frozen``, FPS starts at point 0.
 
         Returns:
           (B, M, D), not normalized (the reference's ``embeddings``).
@@ -167,9 +167,8 @@ class ObjectEncoder(nnx.Module):
                     f2 = frozen_pointnet_features(self.pointnet, xyz, rgb,
                                                   object_mask=object_mask, slots=slots)
                 else:
-                    start = None
-                    if rng is not None and cfg.pointnet.fps_start == "random":
-                        start = random_fps_start(rng, xyz.shape[:2], xyz.shape[2])
+                    start = training_fps_start(cfg.pointnet.fps_start, rng, xyz.shape[:2],
+                                               xyz.shape[2])
                     f2 = self.pointnet(xyz, rgb, object_mask=object_mask, fps_start=start,
                                        slots=slots, train=train)["features2"]
             feats.append(self.mlp_pointnet(f2, mask=object_mask, train=train))

@@ -511,6 +511,16 @@ def random_fps_start(key: jax.Array, object_shape: tuple[int, ...], num_points: 
     )
 
 
+def training_fps_start(fps_start: str, key: jax.Array | None, object_shape: tuple[int, ...],
+                       num_points: int):
+    """The ``fps_start`` argument of a forward pass under ``model.pointnet.fps_start``: random
+    starts (``random_fps_start``) when it is "random" and a key is given (a training step),
+    else None (point 0: "first", and every evaluation)."""
+    if key is None or fps_start != "random":
+        return None
+    return random_fps_start(key, object_shape, num_points)
+
+
 class PointNet2(nnx.Module):
     """The reference PointNet++ object classifier (``models/pointcloud/pointnet2.py``).
 
@@ -636,4 +646,5 @@ __all__ = [
     "point_projection",
     "radius_neighbors",
     "random_fps_start",
+    "training_fps_start",
 ]

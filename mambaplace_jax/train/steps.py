@@ -18,7 +18,7 @@ import optax
 from flax import nnx
 
 from mambaplace_jax.models import merge
-from mambaplace_jax.nn.pointnet import random_fps_start
+from mambaplace_jax.nn.pointnet import training_fps_start
 from mambaplace_jax.train import losses
 from mambaplace_jax.workdir import model_item
 
@@ -68,10 +68,9 @@ def make_pointnet_loss(fps_start: str):
 
     def pointnet_loss(model, batch, rng, train):
         valid = batch["valid"]
-        starts = None
-        if rng is not None and fps_start == "random":
-            starts = random_fps_start(jax.random.fold_in(rng, 7), batch["xyz"].shape[:-2],
-                                      batch["xyz"].shape[-2])
+        key = None if rng is None else jax.random.fold_in(rng, 7)
+        starts = training_fps_start(fps_start, key, batch["xyz"].shape[:-2],
+                                    batch["xyz"].shape[-2])
         out = model(batch["xyz"], batch["rgb"], object_mask=valid, fps_start=starts,
                     train=train, rng=rng)
         l_cls = losses.cross_entropy(out["class_logits"], batch["object_label"], valid)
