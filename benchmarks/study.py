@@ -83,15 +83,19 @@ def grid(epochs: Optional[tuple[int, int]] = None) -> list[Run]:
     for seed in SEEDS:
         for fam in FAMILIES:
             add(Run(fam, seed, *budget), "main")
-    for frac in FRACTIONS:
-        for fam in ("mambaplace", "text2loc"):
-            add(Run(fam, 0, *budget, frac), "scaling")
-    def priority(r: Run):  # the central comparison first, then one release seed, the scaling
+    for seed in SEEDS:  # seeds 1 and 2: the fractions where seed 0's sign is within the spread
+        for frac in FRACTIONS:
+            for fam in ("mambaplace", "text2loc"):
+                add(Run(fam, seed, *budget, frac), "scaling")
+
+    def priority(r: Run):  # the central comparison, one release seed, seed 0's scaling, the rest
         if "curves" in runs[r]:
             return (0,)
         if r.family == "mambaplace_release":
             return (2 if r.seed == 0 else 4, r.seed)
-        return (1 if "main" in runs[r] else 3, r.seed, r.train_fraction)
+        if "main" in runs[r]:
+            return (1, r.seed)
+        return (3 if r.seed == 0 else 5, r.seed, r.train_fraction)
 
     ranked = sorted(runs, key=priority)
     return [Run(r.family, r.seed, r.coarse_epochs, r.fine_epochs, r.train_fraction,
@@ -362,6 +366,9 @@ def load_runs(results: Path) -> list[dict]:
     return [json.loads(f.read_text()) for f in sorted((Path(results) / "runs").glob("*.json"))]
 
 
+SCALING_METRICS = ("R@5", "loc k=1 @5 m")
+
+
 def _mean_std(xs) -> tuple[float, Optional[float]]:
     xs = np.asarray(xs, np.float64)
     return float(xs.mean()), (float(xs.std(ddof=1)) if len(xs) > 1 else None)
@@ -435,7 +442,7 @@ def main_rows(runs: list[dict]) -> dict[str, list[dict]]:
 def summary(runs: list[dict]) -> dict:
     rows = main_rows(runs)
     out = {"budget": {"coarse_epochs": COARSE_EPOCHS, "fine_epochs": FINE_EPOCHS},
-           "main": {}, "bootstrap": [], "scaling": {}, "curves": {}}
+           "main": {}, "bootstrap": [], "scaling": {}, "scaling_difference": [], "curves": {}}
     for fam, rs in rows.items():
         out["main"][fam] = {"seeds": [r["seed"] for r in rs], "params": rs[0]["params"],
                             "costs": {k: _mean_std([_costs(r)[k] for r in rs])[0]
@@ -451,14 +458,23 @@ def summary(runs: list[dict]) -> dict:
     for (fam, frac, c, f, ov), rs in groups(runs).items():
         if (c, f, ov) == (COARSE_EPOCHS, FINE_EPOCHS, ()):
             scaling.setdefault(fam, {})[frac] = rs
-    for fam, by_frac in scaling.items():  # the seeds every fraction has, so points compare
-        seeds = set.intersection(*({r["seed"] for r in rs} for rs in by_frac.values()))
+    for fam, by_frac in scaling.items():  # every seed a fraction has: n differs by fraction
         for frac, rs in sorted(by_frac.items()):
-            ms = [_metrics(r, "test") for r in rs if r["seed"] in seeds]
-            out["scaling"].setdefault(fam, []).append(
-                {"train_fraction": frac, "train_poses": rs[0]["train_poses"],
-                 "seeds": sorted(seeds),
-                 **{k: _mean_std([m[k] for m in ms])[0] for k in ("R@5", "loc k=1 @5 m")}})
+            ms = [_metrics(r, "test") for r in rs]
+            point = {"train_fraction": frac, "train_poses": rs[0]["train_poses"],
+                     "seeds": [r["seed"] for r in rs]}
+            for k in SCALING_METRICS:
+                point[k], point[f"{k} std"] = _mean_std([m[k] for m in ms])
+                point[f"{k} per seed"] = [m[k] for m in ms]
+            out["scaling"].setdefault(fam, []).append(point)
+    if {"mambaplace", "text2loc"} <= set(scaling):  # mambaplace minus text2loc, seed by seed
+        for frac in sorted(set(scaling["mambaplace"]) & set(scaling["text2loc"])):
+            a, b = ({r["seed"]: _metrics(r, "test") for r in scaling[f][frac]}
+                    for f in ("mambaplace", "text2loc"))
+            seeds = sorted(set(a) & set(b))
+            out["scaling_difference"].append(
+                {"train_fraction": frac, "seeds": seeds,
+                 **{k: [a[s][k] - b[s][k] for s in seeds] for k in SCALING_METRICS}})
     for r in runs:
         if "curves" in r["phases"] or r["train_fraction"] == 1 and not r["overrides"]:
             out["curves"][r["run"]] = {
@@ -527,15 +543,21 @@ def tables(runs: list[dict]) -> str:
          f"{v['costs']['eval test queries/s']:.0f}"] for fam, v in s["main"].items()])
     if any(len(v) > 1 for v in s["scaling"].values()):
         lines += ["**Data scaling** (test; the same budget, a fixed subset of the training "
-                  "cells with their poses)", ""]
+                  "cells with their poses; mean ± std over the seeds each row has)", ""]
         body = []
         for fam, pts in s["scaling"].items():
             for p in pts:
                 body.append([f"`{fam}`", f"{p['train_fraction']:g}", f"{p['train_poses']:,}",
-                             ", ".join(map(str, p["seeds"])), f"{p['R@5']:.3f}",
-                             f"{p['loc k=1 @5 m']:.3f}"])
+                             ", ".join(map(str, p["seeds"])),
+                             *(_fmt(p[f"{k} per seed"]) for k in SCALING_METRICS)])
         lines += _table(["family", "train fraction", "training poses", "seeds", "R@5",
                          "loc k=1 @5 m"], body)
+    if s["scaling_difference"]:
+        lines += ["**Data scaling, `mambaplace` minus `text2loc`** (test, seed by seed)", ""]
+        lines += _table(["train fraction", "seeds", "R@5 per seed", "loc k=1 @5 m per seed"], [
+            [f"{d['train_fraction']:g}", ", ".join(map(str, d["seeds"])),
+             *(" / ".join(f"{v:+.3f}" for v in d[k]) for k in SCALING_METRICS)]
+            for d in s["scaling_difference"]])
     return "\n".join(lines)
 
 
@@ -581,11 +603,14 @@ def plot(results: Path) -> list[Path]:
     for ax, metric in zip(axes, ("R@5", "loc k=1 @5 m")):
         for fam, pts in s["scaling"].items():
             ax.plot([p["train_poses"] for p in pts], [p[metric] for p in pts], marker="o",
-                    color=colors.get(fam), label=fam)
+                    color=colors.get(fam), label=f"{fam} (mean over its seeds)")
+            for p in pts:  # each seed as a small dot, so n per point shows
+                ax.scatter([p["train_poses"]] * len(p["seeds"]), p[f"{metric} per seed"],
+                           s=9, color=colors.get(fam), alpha=0.5)
         ax.set(xscale="log", xlabel="training poses", ylabel=f"test {metric}")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
-    fig.suptitle("Data scaling (kitti-scale, seed 0, the same budget)")
+    fig.suptitle("Data scaling (kitti-scale, the same budget; dots: single seeds)")
     fig.tight_layout()
     out.append(Path(results) / "data_scaling.png")
     fig.savefig(out[1], dpi=120)

@@ -124,8 +124,12 @@ def test_grid_has_each_run_once_and_names_its_phases():
     assert {(r.family, r.seed) for r in main} == {(f, s) for f in study.FAMILIES
                                                   for s in study.SEEDS}
     assert runs[0].phases[0] == "curves"
-    fracs = {r.train_fraction for r in runs if "scaling" in r.phases}
-    assert fracs == set(study.FRACTIONS)
+    scaling = {(r.seed, r.train_fraction) for r in runs if "scaling" in r.phases}
+    assert scaling == {(s, f) for s in study.SEEDS for f in study.FRACTIONS}
+    names = [r.name for r in runs]  # seed 0's scaling and the release seeds before seeds 1-2's
+    assert names.index("mambaplace_release-s0-c12-f8") < names.index("mambaplace-s1-c12-f8-tf0.125")
+    assert max(names.index(f"text2loc-s0-c12-f8-tf{f:g}") for f in study.FRACTIONS[:-1]) < \
+        names.index("mambaplace-s1-c12-f8-tf0.125")
 
 
 def test_bits_round_trip():
@@ -171,6 +175,9 @@ def test_tables_and_bootstrap_from_run_files_alone(tmp_path):
     for frac, poses in ((0.25, 250), (0.5, 500)):
         run = _fake_run("text2loc", 0, 0.3 + frac / 4, 0.2, fraction=frac, poses=poses)
         (runs / f"t2l-{frac}.json").write_text(json.dumps(run))
+    for seed in (0, 1):  # a second seed at one fraction, for mambaplace only
+        run = _fake_run("mambaplace", seed, 0.5, 0.2, fraction=0.25, poses=250)
+        (runs / f"mp-0.25-{seed}.json").write_text(json.dumps(run))
     md = tmp_path / "RESULTS.md"
     md.write_text(f"intro\n{study.TABLE_BEGIN}\nthe stale table\n{study.TABLE_END}\nafter\n")
     text = study.write_tables(tmp_path, md)
@@ -188,8 +195,18 @@ def test_tables_and_bootstrap_from_run_files_alone(tmp_path):
     assert boot["r5"]["seed_pairs"] == [0, 1, 2] and lo < boot["r5"]["difference"] < hi
     assert 0.05 < lo < 0.10 < hi < 0.15  # the fake runs differ by 0.10 in R@5
     assert [p["train_poses"] for p in s["scaling"]["text2loc"]] == [250, 500, 1000]
-    assert all(p["seeds"] == [0] for p in s["scaling"]["text2loc"])  # only seed 0 at F < 1
-    assert "mambaplace" not in s["scaling"] or len(s["scaling"]["mambaplace"]) == 1
+    assert [p["seeds"] for p in s["scaling"]["text2loc"]] == [[0], [0], [0, 1, 2]]
+    mp = {p["train_fraction"]: p for p in s["scaling"]["mambaplace"]}
+    assert mp[0.25]["seeds"] == [0, 1] and mp[0.25]["R@5"] == pytest.approx(
+        np.mean(mp[0.25]["R@5 per seed"])) and mp[0.25]["R@5 std"] is not None
+    diff = {d["train_fraction"]: d for d in s["scaling_difference"]}
+    assert set(diff) == {0.25, 1.0} and diff[0.25]["seeds"] == [0] and diff[1.0]["seeds"] == [0, 1, 2]
+    t2l_025 = s["scaling"]["text2loc"][0]["R@5"]
+    assert diff[0.25]["R@5"] == [pytest.approx(mp[0.25]["R@5 per seed"][0] - t2l_025)]
+    assert all(0.05 < d < 0.15 for d in diff[1.0]["R@5"])  # 0.60 vs 0.50 per seed
+    row = next(l for l in text.split("minus `text2loc`** (test")[1].splitlines()
+               if l.startswith("| 1 | 0, 1, 2 |"))
+    assert row.count("+0.") == 6  # three seed pairs, two metrics, one signed difference each
     paths = study.plot(tmp_path)
     assert all(p.stat().st_size > 10_000 for p in paths)
 
