@@ -451,9 +451,12 @@ def summary(runs: list[dict]) -> dict:
             ms = [_metrics(r, split) for r in rs]
             out["main"][fam][split] = {k: dict(zip(("mean", "std"), _mean_std([m[k] for m in ms])))
                                        for k in ms[0] if ms[0][k] is not None}
-    if "mambaplace" in rows and "text2loc" in rows:
-        for metric in ("r5", "loc1_5m"):
-            out["bootstrap"].append(paired_bootstrap(rows["mambaplace"], rows["text2loc"], metric))
+    for fam in ("mambaplace", "mambaplace_release"):  # each scan family against the baseline
+        if fam in rows and "text2loc" in rows:
+            for metric in ("r5", "loc1_5m"):
+                boot = paired_bootstrap(rows[fam], rows["text2loc"], metric)
+                if boot:  # no seed in common: no pairs
+                    out["bootstrap"].append({"a": fam, "b": "text2loc", **boot})
     scaling: dict[str, dict[float, list[dict]]] = {}
     for (fam, frac, c, f, ov), rs in groups(runs).items():
         if (c, f, ov) == (COARSE_EPOCHS, FINE_EPOCHS, ()):
@@ -525,11 +528,12 @@ def tables(runs: list[dict]) -> str:
                          "train R@5 (scene)"], body)
     s = summary(runs)
     if s["bootstrap"]:
-        lines += ["**Paired difference, `mambaplace` minus `text2loc` (test)**: per query, "
-                  "pooled over the seed pairs; 95 % percentile interval of "
+        lines += ["**Paired difference against `text2loc` (test)**: per query, pooled over the "
+                  "seed pairs; 95 % percentile interval of "
                   f"{BOOTSTRAP_RESAMPLES:,} resamples of the queries.", ""]
-        lines += _table(["metric", "seed pairs", "queries", "difference", "95 % interval"], [
-            [b["metric"].replace("r5", "R@5").replace("loc1_5m", "loc k=1 @5 m"),
+        lines += _table(["difference", "metric", "seed pairs", "queries", "mean", "95 % interval"], [
+            [f"`{b['a']}` minus `{b['b']}`",
+             b["metric"].replace("r5", "R@5").replace("loc1_5m", "loc k=1 @5 m"),
              ", ".join(map(str, b["seed_pairs"])), f"{b['queries']:,}", f"{b['difference']:+.4f}",
              f"[{b['ci95'][0]:+.4f}, {b['ci95'][1]:+.4f}]"] for b in s["bootstrap"]])
     lines += ["**Cost** (mean over the seeds; the 2-core VM, two runs at a time beside other "

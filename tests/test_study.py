@@ -172,6 +172,7 @@ def test_tables_and_bootstrap_from_run_files_alone(tmp_path):
             run = _fake_run(fam, seed, r5, loc)
             run["phases"] = ["curves", "main"] if seed == 0 else ["main"]
             (runs / f"{fam}-{seed}.json").write_text(json.dumps(run))
+    (runs / "release-1.json").write_text(json.dumps(_fake_run("mambaplace_release", 1, 0.5, 0.25)))
     for frac, poses in ((0.25, 250), (0.5, 500)):
         run = _fake_run("text2loc", 0, 0.3 + frac / 4, 0.2, fraction=frac, poses=poses)
         (runs / f"t2l-{frac}.json").write_text(json.dumps(run))
@@ -190,7 +191,12 @@ def test_tables_and_bootstrap_from_run_files_alone(tmp_path):
           for i in (0, 1, 2)]
     assert s["main"]["mambaplace"]["test"]["R@5"]["mean"] == pytest.approx(np.mean(r5))
     assert f"{np.mean(r5):.3f} ± {np.std(r5, ddof=1):.3f}" in text
-    boot = {b["metric"]: b for b in s["bootstrap"]}
+    boot = {(b["a"], b["metric"]): b for b in s["bootstrap"]}
+    assert set(boot) == {(a, m) for a in ("mambaplace", "mambaplace_release")
+                         for m in ("r5", "loc1_5m")}
+    assert boot["mambaplace_release", "r5"]["seed_pairs"] == [1]  # only the seeds both have
+    assert abs(boot["mambaplace_release", "r5"]["difference"]) < 0.05  # 0.50 vs 0.50
+    boot = {m: b for (a, m), b in boot.items() if a == "mambaplace"}
     lo, hi = boot["r5"]["ci95"]
     assert boot["r5"]["seed_pairs"] == [0, 1, 2] and lo < boot["r5"]["difference"] < hi
     assert 0.05 < lo < 0.10 < hi < 0.15  # the fake runs differ by 0.10 in R@5
