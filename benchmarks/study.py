@@ -83,7 +83,9 @@ def grid(epochs: Optional[tuple[int, int]] = None) -> list[Run]:
     for seed in SEEDS:
         for fam in FAMILIES:
             add(Run(fam, seed, *budget), "main")
-    for seed in SEEDS:  # seeds 1 and 2: the fractions where seed 0's sign is within the spread
+    # Every seed at every fraction (the full-data ones are the main runs): seeds 1 and 2 are
+    # for the fractions where seed 0's difference is within the seed spread of the main table.
+    for seed in SEEDS:
         for frac in FRACTIONS:
             for fam in ("mambaplace", "text2loc"):
                 add(Run(fam, seed, *budget, frac), "scaling")
@@ -470,14 +472,16 @@ def summary(runs: list[dict]) -> dict:
                 point[k], point[f"{k} std"] = _mean_std([m[k] for m in ms])
                 point[f"{k} per seed"] = [m[k] for m in ms]
             out["scaling"].setdefault(fam, []).append(point)
-    if {"mambaplace", "text2loc"} <= set(scaling):  # mambaplace minus text2loc, seed by seed
-        for frac in sorted(set(scaling["mambaplace"]) & set(scaling["text2loc"])):
-            a, b = ({r["seed"]: _metrics(r, "test") for r in scaling[f][frac]}
-                    for f in ("mambaplace", "text2loc"))
-            seeds = sorted(set(a) & set(b))
+    points = {fam: {p["train_fraction"]: p for p in pts} for fam, pts in out["scaling"].items()}
+    if {"mambaplace", "text2loc"} <= set(points):  # mambaplace minus text2loc, seed by seed
+        for frac in sorted(set(points["mambaplace"]) & set(points["text2loc"])):
+            a, b = (points[f][frac] for f in ("mambaplace", "text2loc"))
+            seeds = sorted(set(a["seeds"]) & set(b["seeds"]))
+            per_seed = {k: [dict(zip(p["seeds"], p[f"{k} per seed"])) for p in (a, b)]
+                        for k in SCALING_METRICS}
             out["scaling_difference"].append(
                 {"train_fraction": frac, "seeds": seeds,
-                 **{k: [a[s][k] - b[s][k] for s in seeds] for k in SCALING_METRICS}})
+                 **{k: [x[s] - y[s] for s in seeds] for k, (x, y) in per_seed.items()}})
     for r in runs:
         if "curves" in r["phases"] or r["train_fraction"] == 1 and not r["overrides"]:
             out["curves"][r["run"]] = {
