@@ -405,6 +405,21 @@ def _costs(run: dict) -> dict:
             "eval test queries/s": run["evaluate_test_queries_per_s"]}
 
 
+def _mean_costs(rs: list[dict]) -> dict:
+    return {k: _mean_std([_costs(r)[k] for r in rs])[0] for k in _costs(rs[0])}
+
+
+COST_HEADER = ["coarse / fine params", "coarse samples/s", "fine samples/s",
+               "coarse wall per epoch", "peak RSS", "evaluate test queries/s"]
+
+
+def _cost_cells(params: dict, costs: dict) -> list[str]:
+    """The cost columns of a table row (COST_HEADER), from summary.json's params and costs."""
+    return [f"{params['coarse']:,} / {params['fine']:,}", f"{costs['coarse samples/s']:.0f}",
+            f"{costs['fine samples/s']:.0f}", f"{costs['coarse wall s/epoch'] / 60:.1f} min",
+            f"{costs['peak RSS GB']:.2f} GB", f"{costs['eval test queries/s']:.0f}"]
+
+
 def groups(runs: list[dict]) -> dict[tuple, list[dict]]:
     """Runs that differ only by seed: (family, train_fraction, coarse, fine epochs, overrides)."""
     out: dict[tuple, list[dict]] = {}
@@ -447,8 +462,7 @@ def summary(runs: list[dict]) -> dict:
            "main": {}, "bootstrap": [], "scaling": {}, "scaling_difference": [], "curves": {}}
     for fam, rs in rows.items():
         out["main"][fam] = {"seeds": [r["seed"] for r in rs], "params": rs[0]["params"],
-                            "costs": {k: _mean_std([_costs(r)[k] for r in rs])[0]
-                                      for k in _costs(rs[0])}}
+                            "costs": _mean_costs(rs)}
         for split in ("val", "test"):
             ms = [_metrics(r, split) for r in rs]
             out["main"][fam][split] = {k: dict(zip(("mean", "std"), _mean_std([m[k] for m in ms])))
@@ -467,7 +481,8 @@ def summary(runs: list[dict]) -> dict:
         for frac, rs in sorted(by_frac.items()):
             ms = [_metrics(r, "test") for r in rs]
             point = {"train_fraction": frac, "train_poses": rs[0]["train_poses"],
-                     "seeds": [r["seed"] for r in rs]}
+                     "seeds": [r["seed"] for r in rs], "params": rs[0]["params"],
+                     "costs": _mean_costs(rs)}
             for k in SCALING_METRICS:
                 point[k], point[f"{k} std"] = _mean_std([m[k] for m in ms])
                 point[f"{k} per seed"] = [m[k] for m in ms]
@@ -543,23 +558,21 @@ def tables(runs: list[dict]) -> str:
     lines += ["**Cost** (mean over the seeds; the 2-core VM, two runs at a time beside other "
               "work, so read them as ratios between rows; evaluate's queries/s moved several-fold "
               "with what ran beside it: BENCHMARKS.md has it measured one run at a time)", ""]
-    lines += _table(["family", "coarse / fine params", "coarse samples/s", "fine samples/s",
-                     "coarse wall per epoch", "peak RSS", "evaluate test queries/s"], [
-        [f"`{fam}`", f"{v['params']['coarse']:,} / {v['params']['fine']:,}",
-         f"{v['costs']['coarse samples/s']:.0f}", f"{v['costs']['fine samples/s']:.0f}",
-         f"{v['costs']['coarse wall s/epoch'] / 60:.1f} min", f"{v['costs']['peak RSS GB']:.2f} GB",
-         f"{v['costs']['eval test queries/s']:.0f}"] for fam, v in s["main"].items()])
+    lines += _table(["family", *COST_HEADER], [[f"`{fam}`", *_cost_cells(v["params"], v["costs"])]
+                                                for fam, v in s["main"].items()])
     if any(len(v) > 1 for v in s["scaling"].values()):
         lines += ["**Data scaling** (test; the same budget, a fixed subset of the training "
-                  "cells with their poses; mean ± std over the seeds each row has)", ""]
+                  "cells with their poses; mean ± std over the seeds each row has; the costs "
+                  "as in the cost table, mean over the seeds)", ""]
         body = []
         for fam, pts in s["scaling"].items():
             for p in pts:
                 body.append([f"`{fam}`", f"{p['train_fraction']:g}", f"{p['train_poses']:,}",
                              ", ".join(map(str, p["seeds"])),
-                             *(_fmt(p[f"{k} per seed"]) for k in SCALING_METRICS)])
+                             *(_fmt(p[f"{k} per seed"]) for k in SCALING_METRICS),
+                             *_cost_cells(p["params"], p["costs"])])
         lines += _table(["family", "train fraction", "training poses", "seeds", "R@5",
-                         "loc k=1 @5 m"], body)
+                         "loc k=1 @5 m", *COST_HEADER], body)
     if s["scaling_difference"]:
         lines += ["**Data scaling, `mambaplace` minus `text2loc`** (test, seed by seed)", ""]
         lines += _table(["train fraction", "seeds", "R@5 per seed", "loc k=1 @5 m per seed"], [

@@ -213,6 +213,10 @@ def test_tables_and_bootstrap_from_run_files_alone(tmp_path):
     row = next(l for l in text.split("minus `text2loc`** (test")[1].splitlines()
                if l.startswith("| 1 | 0, 1, 2 |"))
     assert row.count("+0.") == 6  # three seed pairs, two metrics, one signed difference each
+    costs = "| 10 / 5 | 100 | 200 | 0.8 min | 2.00 GB | 50 |"  # every scaling row has them
+    row = next(l for l in text.splitlines() if l.startswith("| `text2loc` | 0.25 | 250 | 0 |"))
+    assert row.endswith(costs)
+    assert s["scaling"]["mambaplace"][0]["costs"]["peak RSS GB"] == pytest.approx(2.0)
     paths = study.plot(tmp_path)
     assert all(p.stat().st_size > 10_000 for p in paths)
 
