@@ -406,7 +406,8 @@ def _costs(run: dict) -> dict:
 
 
 def _mean_costs(rs: list[dict]) -> dict:
-    return {k: _mean_std([_costs(r)[k] for r in rs])[0] for k in _costs(rs[0])}
+    costs = [_costs(r) for r in rs]
+    return {k: float(np.mean([c[k] for c in costs])) for k in costs[0]}
 
 
 COST_HEADER = ["coarse / fine params", "coarse samples/s", "fine samples/s",
